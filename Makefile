@@ -1,0 +1,38 @@
+# The two set-up commands (see README): `make demo` and `make test`.
+# Each creates .venv when missing and installs cocarry with everything it needs.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.cocarry-installed
+DEMO_OUT ?= results/demo
+PYTEST_ARGS ?= -n 2
+
+.PHONY: demo test venv system-deps bench clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	# torch is pinned to the CPU build in pyproject.toml (an unpinned torch pulls CUDA).
+	$(BIN)/python -m pip install -q -e ".[test,ray]"
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+# Xvfb and xdotool drive the GUI tests in a real (virtual) X display.
+system-deps:
+	@if ! command -v Xvfb >/dev/null || ! command -v xdotool >/dev/null; then \
+		if [ "$$(id -u)" = 0 ]; then apt-get update -qq && apt-get install -y -qq xvfb xdotool x11-utils >/dev/null; \
+		else echo "note: install xvfb and xdotool (Debian) to run the GUI tests"; fi; \
+	fi
+
+demo: venv
+	$(BIN)/cocarry showcase --out $(DEMO_OUT)
+
+test: venv system-deps
+	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+bench: venv
+	$(BIN)/python benchmarks/bench_sim.py
+
+clean:
+	rm -rf $(VENV) results .pytest_cache

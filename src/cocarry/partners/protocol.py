@@ -1,0 +1,101 @@
+"""The partner plug-in protocol: anything that holds one end of the table.
+
+A simulated person, a replayed demonstration, a planner or a real person at the keyboard all
+look the same to the episode runner::
+
+    factory(role: str, rng: numpy.random.Generator) -> partner     # role: "human" or "robot"
+    partner.reset(scenario: dict) -> None
+    partner.act(obs: dict) -> numpy array of shape (2,)            # world-frame force in [-1, 1]
+
+``scenario`` is :meth:`cocarry.sim.scenario.Scenario.to_dict` (``table_init``, ``goal``,
+``obstacles``, ``obstacle_sizes``, ``window``, ``dt``, ``name``, ``map_set``). ``obs`` holds
+``t`` (s), ``step``, ``table_pose`` [x, y, theta], ``table_velocity`` [vx, vy, omega] and
+``own_last_action`` [fx, fy]; a partner never sees the other's force, only how the table
+moves. A partner that sets ``wants_partner_force = True`` also gets ``partner_force``, the
+other agent's last applied action as a force sensor at its handle would read it (planners).
+
+``role`` says which handle it holds: "robot" = player 1 (triangle end), "human" = player 2
+(circle end). Partners are named on the command line either by a built-in name (see
+:data:`BUILTIN_PARTNERS`) or by import path ``package.module:factory``.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any, Callable, Protocol, runtime_checkable
+
+import numpy as np
+
+ROLES = ("robot", "human")
+
+
+@runtime_checkable
+class Partner(Protocol):
+    def reset(self, scenario: dict) -> None: ...
+
+    def act(self, obs: dict) -> np.ndarray: ...
+
+
+PartnerFactory = Callable[[str, np.random.Generator], Partner]
+
+# Built-in partner names -> "module:factory". Later layers register theirs here (planners,
+# simulated people); users name their own by import path instead.
+BUILTIN_PARTNERS: dict[str, str] = {
+    "idle": "cocarry.partners.basic:idle",
+}
+
+
+class PartnerError(ValueError):
+    """A partner spec that cannot be resolved, or a partner that broke the protocol."""
+
+
+def resolve_factory(spec: str) -> PartnerFactory:
+    """The factory for a built-in name or a ``module:attribute`` import path."""
+    target = BUILTIN_PARTNERS.get(spec, spec)
+    if ":" not in target:
+        names = ", ".join(sorted(BUILTIN_PARTNERS))
+        raise PartnerError(f"unknown partner {spec!r}: use one of [{names}] or an import path 'package.module:factory'")
+    module_name, _, attr = target.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise PartnerError(f"partner {spec!r}: cannot import module {module_name!r} ({exc})") from exc
+    factory = getattr(module, attr, None)
+    if not callable(factory):
+        raise PartnerError(f"partner {spec!r}: {module_name!r} has no callable {attr!r}")
+    return factory
+
+
+def make_partner(spec: str, role: str, rng: np.random.Generator) -> Partner:
+    """Build a partner for ``role`` from a name or import path, checking the protocol."""
+    if role not in ROLES:
+        raise PartnerError(f"role must be one of {ROLES}, got {role!r}")
+    partner = resolve_factory(spec)(role, rng)
+    if not isinstance(partner, Partner):
+        raise PartnerError(f"partner {spec!r} for role {role!r} lacks reset(scenario) / act(obs)")
+    return partner
+
+
+def checked_action(partner: Any, action: Any, role: str) -> np.ndarray:
+    """A partner's output as a float64 (2,) force in [-1, 1]; a wrong shape or NaN is an error
+    naming the partner (never a NaN state later)."""
+    a = np.asarray(action, dtype=np.float64).reshape(-1)
+    if a.shape != (2,) or not np.all(np.isfinite(a)):
+        raise PartnerError(f"{role} partner {type(partner).__name__} returned {action!r}; expected 2 finite numbers")
+    return np.clip(a, -1.0, 1.0)
+
+
+def observation(
+    t: float, step: int, state: np.ndarray, own_last_action: np.ndarray, partner_force: np.ndarray | None = None
+) -> dict[str, Any]:
+    """The ``obs`` dict a partner receives, from the table state row [x, y, th, vx, vy, om]."""
+    obs = {
+        "t": float(t),
+        "step": int(step),
+        "table_pose": np.asarray(state[:3], dtype=np.float64).copy(),
+        "table_velocity": np.asarray(state[3:6], dtype=np.float64).copy(),
+        "own_last_action": np.asarray(own_last_action, dtype=np.float64).copy(),
+    }
+    if partner_force is not None:
+        obs["partner_force"] = np.asarray(partner_force, dtype=np.float64).copy()
+    return obs

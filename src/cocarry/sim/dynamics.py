@@ -1,0 +1,150 @@
+"""Table dynamics as pure functions over arrays of N tables (reference-facts section 2).
+
+A state row is ``[x, y, theta, vx, vy, omega]`` (px, px, rad, px/s, px/s, rad/s); a joint action
+row is ``[robot_fx, robot_fy, human_fx, human_fy]`` in [-1, 1], world (screen) axes. The single
+environment is the N = 1 case of :func:`step`; there is no second implementation.
+
+Per step, with ``F1 = scale * clip(robot)``, ``F2 = scale * clip(human)``::
+
+    a     = (-b v + F1 + F2) / m
+    M     = (L/2) (sin th (F2x - F1x) + cos th (F2y - F1y))
+    alpha = clip((-d omega + M) / I, -max_alpha, max_alpha)
+    pose <- pose + v dt + a dt^2 / 2      (theta wrapped to [0, 2 pi))
+    v    <- v + a dt
+
+Positions advance from the old velocities first, then the velocities, as in the reference.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from .params import DEFAULT_PARAMS, TableParams
+
+TWO_PI = 2.0 * math.pi
+STATE_DIM = 6
+ACTION_DIM = 4
+
+
+@nb.njit(cache=True, inline="always")
+def _wrap_angle(theta: float) -> float:
+    w = theta % TWO_PI
+    # float modulo can return 2 pi itself for tiny negative inputs
+    return 0.0 if w >= TWO_PI else w
+
+
+@nb.njit(cache=True, inline="always")
+def step_one(x, y, th, vx, vy, om, a0, a1, a2, a3, p):
+    """One table, one step: returns (x, y, th, vx, vy, om, ax, ay, alpha)."""
+    m, b, inertia, length, d, scale, max_alpha, dt = p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7]
+    f1x = scale * min(1.0, max(-1.0, a0))
+    f1y = scale * min(1.0, max(-1.0, a1))
+    f2x = scale * min(1.0, max(-1.0, a2))
+    f2y = scale * min(1.0, max(-1.0, a3))
+    ax = (-b * vx + f1x + f2x) / m
+    ay = (-b * vy + f1y + f2y) / m
+    mz = 0.5 * length * (math.sin(th) * (f2x - f1x) + math.cos(th) * (f2y - f1y))
+    alpha = min(max_alpha, max(-max_alpha, (-d * om + mz) / inertia))
+    h = 0.5 * dt * dt
+    return (
+        x + vx * dt + ax * h,
+        y + vy * dt + ay * h,
+        _wrap_angle(th + om * dt + alpha * h),
+        vx + ax * dt,
+        vy + ay * dt,
+        om + alpha * dt,
+        ax,
+        ay,
+        alpha,
+    )
+
+
+@nb.njit(cache=True, inline="always")
+def interaction_force_one(th, a0, a1, a2, a3, p):
+    """(F1 - F2) . (p1 - p2) with p1 - p2 = 2 r (cos th, -sin th) and clipped, scaled forces."""
+    scale, r = p[5], p[8]
+    d0 = min(1.0, max(-1.0, a0)) - min(1.0, max(-1.0, a2))
+    d1 = min(1.0, max(-1.0, a1)) - min(1.0, max(-1.0, a3))
+    return scale * 2.0 * r * (d0 * math.cos(th) - d1 * math.sin(th))
+
+
+@nb.njit(cache=True)
+def _step_rows(state, action, p, out_state, out_accel) -> None:
+    for i in range(state.shape[0]):
+        r = step_one(
+            state[i, 0], state[i, 1], state[i, 2], state[i, 3], state[i, 4], state[i, 5],
+            action[i, 0], action[i, 1], action[i, 2], action[i, 3], p,
+        )
+        for j in range(6):
+            out_state[i, j] = r[j]
+        out_accel[i, 0], out_accel[i, 1], out_accel[i, 2] = r[6], r[7], r[8]
+
+
+def check_actions(action: np.ndarray, n: int) -> np.ndarray:
+    """Return ``action`` as a float64 (n, 4) array; raise ValueError on a wrong shape or on
+    NaN/inf (values outside [-1, 1] are fine: the dynamics clip them)."""
+    a = np.asarray(action, dtype=np.float64)
+    if a.shape != (n, ACTION_DIM):
+        if a.size == n * ACTION_DIM and a.ndim <= 2:
+            a = a.reshape(n, ACTION_DIM)
+        else:
+            raise ValueError(f"action must have shape ({n}, {ACTION_DIM}), got {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"action contains NaN or inf: {a.tolist() if a.size <= 16 else '...'}")
+    return a
+
+
+def step(
+    state: np.ndarray,
+    action: np.ndarray,
+    params: TableParams | np.ndarray = DEFAULT_PARAMS,
+    *,
+    out: np.ndarray | None = None,
+    accel_out: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Advance N tables by one step.
+
+    Args:
+        state: (N, 6) float64 states.
+        action: (N, 4) joint actions; clipped to [-1, 1]; NaN/inf raise ValueError.
+        params: a :class:`TableParams` or its packed ``as_array()`` vector (faster in loops).
+        out, accel_out: optional preallocated (N, 6) / (N, 3) outputs (may alias nothing).
+
+    Returns:
+        ``(next_state, accel)`` where accel rows are ``[a_x, a_y, alpha]`` applied this step.
+    """
+    s = np.asarray(state, dtype=np.float64)
+    if s.ndim != 2 or s.shape[1] != STATE_DIM:
+        raise ValueError(f"state must have shape (N, {STATE_DIM}), got {s.shape}")
+    a = check_actions(action, s.shape[0])
+    p = params.as_array() if isinstance(params, TableParams) else params
+    if out is None:
+        out = np.empty_like(s)
+    if accel_out is None:
+        accel_out = np.empty((s.shape[0], 3))
+    _step_rows(s, a, p, out, accel_out)
+    return out, accel_out
+
+
+def handle_positions(poses: np.ndarray, offset: float = DEFAULT_PARAMS.handle_offset) -> tuple[np.ndarray, np.ndarray]:
+    """World positions (N, 2) of the robot's and the human's handles for poses (N, 3).
+
+    The robot holds ``centre + r (cos th, -sin th)``, the human the opposite end.
+    """
+    poses = np.asarray(poses, dtype=np.float64)
+    d = offset * np.stack([np.cos(poses[:, 2]), -np.sin(poses[:, 2])], axis=-1)
+    return poses[:, :2] + d, poses[:, :2] - d
+
+
+def interaction_force(
+    poses: np.ndarray, action: np.ndarray, params: TableParams = DEFAULT_PARAMS
+) -> np.ndarray:
+    """Kumar-Waldron interaction force ``(F1 - F2) . (p1 - p2)`` per table, with the handles
+    where they are now (the reference froze them at reset). Positive = the pair pulls the table
+    apart, negative = they squeeze it; either is effort that does not move the table."""
+    a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0) * params.force_scale
+    p1, p2 = handle_positions(poses, params.handle_offset)
+    return np.einsum("ij,ij->i", a[:, 0:2] - a[:, 2:4], p1 - p2)

@@ -1,0 +1,53 @@
+"""The ``cocarry`` command line. Each subcommand lives in its own module with a ``register``
+function that adds its parser; this file only assembles them and maps errors to exit codes.
+
+Exit codes: 0 success, 1 the job ran but failed its goal, 2 bad usage or input, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import Sequence
+
+from .. import __version__
+
+# Subcommand modules, in the order `cocarry --help` lists them.
+COMMAND_MODULES = (
+    "cocarry.ui.showcase",
+    "cocarry.ui.play",
+    "cocarry.ui.maps_command",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="cocarry",
+        description="Human-robot cooperative table carrying: simulate, record, learn, plan, evaluate.",
+    )
+    parser.add_argument("--version", action="version", version=f"cocarry {__version__}")
+    sub = parser.add_subparsers(title="commands", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not hasattr(args, "func"):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("cocarry: interrupted", file=sys.stderr)
+        return 130
+    except (ValueError, FileNotFoundError, FileExistsError) as exc:
+        print(f"cocarry {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
