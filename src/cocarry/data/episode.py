@@ -442,28 +442,35 @@ def save_episode(ep: Episode, path: str | os.PathLike[str], *, overwrite: bool =
     return atomic_write(path, lambda fh: np.savez_compressed(fh, **arrays), overwrite=overwrite)
 
 
-def load_episode(path: str | os.PathLike[str]) -> Episode:
-    """Load and validate one episode file; any problem raises :class:`EpisodeError` naming
-    ``path`` (and the field, where one is at fault)."""
+def read_npz(path: str | os.PathLike[str]) -> dict[str, np.ndarray]:
+    """All arrays of an ``.npz`` file, read without pickle; unreadable, truncated or corrupt
+    files (and object arrays, which would need pickle) raise :class:`EpisodeError` naming the
+    file and, where one is at fault, the key."""
     path = Path(path)
     arrays: dict[str, np.ndarray] = {}
     key = None
     try:
-        npz = np.load(path, allow_pickle=False)
-        if not isinstance(npz, np.lib.npyio.NpzFile):
-            raise EpisodeError("is a single .npy array, not an episode .npz archive", path=path)
-        with npz:
-            for key in npz.files:
-                arrays[key] = npz[key]
+        with open(path, "rb") as fh:  # our own handle: closed even when numpy fails
+            npz = np.load(fh, allow_pickle=False)
+            if not isinstance(npz, np.lib.npyio.NpzFile):
+                raise EpisodeError("is a single .npy array, not an .npz archive", path=path)
+            with npz:
+                for key in npz.files:
+                    arrays[key] = npz[key]
     except (zipfile.BadZipFile, zlib.error, EOFError) as exc:
         where = f"key {key!r} is" if key else "file is"
         raise EpisodeError(f"{where} truncated or corrupt ({type(exc).__name__}: {exc})", path=path, field=key) from None
     except EpisodeError:
         raise
-    except (OSError, ValueError) as exc:
-        # ValueError: not an npz at all, or an object array that would need pickle
-        raise EpisodeError(f"cannot read as an episode .npz ({type(exc).__name__}: {exc})", path=path, field=key) from None
+    except (OSError, ValueError) as exc:  # ValueError: not an npz, or an array that needs pickle
+        raise EpisodeError(f"cannot read as .npz ({type(exc).__name__}: {exc})", path=path, field=key) from None
+    return arrays
+
+
+def load_episode(path: str | os.PathLike[str]) -> Episode:
+    """Load and validate one episode file; any problem raises :class:`EpisodeError` naming
+    ``path`` (and the field, where one is at fault)."""
     try:
-        return Episode.from_arrays(arrays)
+        return Episode.from_arrays(read_npz(path))
     except EpisodeError as exc:
         raise exc.at(path) from None
