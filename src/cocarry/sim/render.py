@@ -20,10 +20,9 @@ The colour constants below are shared with the planner overlays and the play win
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, BinaryIO, Sequence
 
 import numpy as np
 
@@ -31,6 +30,7 @@ import numpy as np
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 import pygame  # noqa: E402  (after the banner switch)
 
+from cocarry.atomic import atomic_write  # noqa: E402
 from cocarry.sim import footprint  # noqa: E402
 from cocarry.sim.scenario import WINDOW, Scenario  # noqa: E402
 
@@ -387,25 +387,17 @@ def write_gif(
                 256, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE
             )
         )
-    target = Path(path)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            images[0].save(
-                fh,
-                format="GIF",
-                save_all=True,
-                append_images=images[1:],
-                duration=max(10, 10 * round(100.0 / fps)),
-                loop=0,
-            )
-        os.chmod(tmp, 0o644)  # mkstemp's 0600 would make the GIF private
-        os.replace(tmp, target)
-    except BaseException:
-        os.unlink(tmp)
-        raise
-    return target
+    def save(fh: BinaryIO) -> None:
+        images[0].save(
+            fh,
+            format="GIF",
+            save_all=True,
+            append_images=images[1:],
+            duration=max(10, 10 * round(100.0 / fps)),
+            loop=0,
+        )
+
+    return atomic_write(path, save)
 
 
 def render_episode_gif(
