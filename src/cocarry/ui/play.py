@@ -1,10 +1,437 @@
-"""``cocarry play``: placeholder until the play window lands."""
+"""``cocarry play``: carry the table together in a window, one simulation step per frame.
+
+Each end of the table is driven by a person (``keyboard``: W A S D for the human's orange disc,
+arrow keys for the robot's blue triangle; or ``joystick``, see :mod:`cocarry.ui.input`) or by a
+partner program named like any partner (``idle``, a planner's name, ``package.module:factory``).
+Partners get ``reset(scenario)`` at the start of each episode and ``act(obs)`` every frame.
+
+Every frame advances the simulation by one step of the scenario's dt (1/30 s): at the default
+``--fps 30`` the game runs in real time; another frame rate plays it faster or slower.
+Episodes end as the environment says (goal reached, collision, step limit); the outcome stays on
+screen for :data:`OUTCOME_SECONDS`, then the next scenario, drawn from ``--map-set`` with
+``--seed``, starts. Keys: Esc (or closing the window) quits, P pauses, R restarts the episode,
+T shows or hides the trail, K hands an end whose joystick was unplugged to the keyboard.
+
+With ``--record DIR`` every finished episode is written to DIR through the data layer's
+:class:`~cocarry.data.recorder.EpisodeRecorder` (one atomic ``.npz`` each); an episode cut
+short by quitting, Ctrl+C or R is not saved.
+
+The game itself is :class:`PlaySession` (no display needed: ``tick(events, held_keys)``
+advances one frame); :func:`run` is the window around it.
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Collection, Sequence
+
+import numpy as np
+
+from ..data.recorder import EpisodeRecorder
+from ..partners.protocol import Partner, checked_action, make_partner, observation
+from ..sim import render
+from ..sim.maps import get_map_set
+from ..sim.scenario import Scenario
+from ..sim.table_carry import MAX_STEPS, TableCarryEnv
+from .input import DEFAULT_DEAD_ZONE, MOVE_KEYS, PEOPLE, Controls, JoystickLike
+
+import pygame  # noqa: E402,I001  (after .input, which hides pygame's import banner)
+
+PERSON_DEVICES = ("keyboard", "joystick")
+OUTCOME_SECONDS = 1.5
+MESSAGE_SECONDS = 5.0
+BANNER_BACKGROUND = (20, 20, 30, 190)
+BANNER_TEXT = (255, 255, 255)
+BANNER_FONT_SIZE = 40  # px at scale 1
+HELP_LINE = "Esc quit   P pause   R restart   T trail"
+_OUTCOME_TEXT = {
+    "success": "SUCCESS",
+    "obstacle": "collision with an obstacle",
+    "wall": "collision with the wall",
+    "timeout": "time is up",
+}
+
+
+@dataclass(frozen=True)
+class PlayConfig:
+    """Options of a play session (the command line's flags). ``robot``/``human``: "keyboard",
+    "joystick" or a partner spec. ``participants``: ids of whoever holds the robot end, then
+    the human end (the order episode files store). ``episodes=None`` plays until quit."""
+
+    robot: str = "keyboard"
+    human: str = "keyboard"
+    map_set: str = "train"
+    seed: int = 0
+    episodes: int | None = None
+    max_steps: int = MAX_STEPS
+    fps: float = 30.0
+    dead_zone: float = DEFAULT_DEAD_ZONE
+    participants: tuple[str, str] | None = None
+    trail: bool = True
+
+    def __post_init__(self) -> None:
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"--seed must be a non-negative integer, got {self.seed!r}")
+        if self.episodes is not None and self.episodes < 1:
+            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
+        if self.max_steps < 1:
+            raise ValueError(f"--max-steps must be >= 1, got {self.max_steps}")
+        if not self.fps > 0:
+            raise ValueError(f"--fps must be > 0, got {self.fps}")
+        if self.participants is not None and (
+            len(self.participants) != 2 or not all(p.strip() for p in self.participants)
+        ):
+            raise ValueError(f"--participants needs two ids 'ROBOT,HUMAN', got {','.join(self.participants)!r}")
+
+    def drives(self, role: str) -> str:
+        return self.robot if role == "robot" else self.human
+
+
+class PlaySession:
+    """The game without its window: scenarios, devices, partners, stepping and recording.
+
+    ``tick(events, held_keys)`` is one frame: it handles the frame's pygame events and, unless
+    the game is paused, advances the simulation one step. ``draw(surface, renderer)`` paints
+    the current frame. ``open_joystick``/``joystick_count`` replace pygame's (tests), ``log``
+    receives every message to the players (the window prints them to stderr).
+    """
+
+    def __init__(
+        self,
+        config: PlayConfig,
+        *,
+        recorder: EpisodeRecorder | None = None,
+        open_joystick: Callable[[int], JoystickLike] | None = None,
+        joystick_count: Callable[[], int] | None = None,
+        log: Callable[[str], None] = lambda message: None,
+    ) -> None:
+        self.config = config
+        self.recorder = recorder
+        self._log = log
+        self.messages: list[tuple[str, int]] = []  # (text, last frame it is shown)
+        self.frame = 0
+        seeds = np.random.SeedSequence(config.seed).spawn(1 + len(PEOPLE))
+        self._rng = np.random.default_rng(seeds[0])
+        self.map_set = get_map_set(config.map_set)
+        self.partners: dict[str, Partner] = {
+            role: make_partner(config.drives(role), role, np.random.default_rng(seed))
+            for role, seed in zip(PEOPLE, seeds[1:])
+            if config.drives(role) not in PERSON_DEVICES
+        }
+        people = {role: config.drives(role) for role in PEOPLE if role not in self.partners}
+        self.controls = Controls(
+            people,
+            dead_zone=config.dead_zone,
+            open_joystick=open_joystick,
+            joystick_count=joystick_count,
+            notify=self.notify,
+        )
+        self.env = TableCarryEnv(map_set=config.map_set, max_steps=config.max_steps)
+        self.running = True
+        self.paused = False
+        self.trail = config.trail
+        self.finished: list[dict[str, Any]] = []  # summaries of the finished episodes
+        self.playing = False  # an episode is under way (False while its outcome is shown)
+        self._outcome_frames = 0  # frames left to show an ended episode's outcome
+        self._begin(self.map_set.sample(self._rng))
+
+    # -- messages and labels -------------------------------------------------------------
+
+    def notify(self, message: str) -> None:
+        """Tell the players: logged now, shown on screen for MESSAGE_SECONDS."""
+        self._log(message)
+        self.messages.append((message, self.frame + round(MESSAGE_SECONDS * self.config.fps)))
+
+    def label(self, role: str) -> str:
+        """What drives ``role``'s end, e.g. "keyboard (WASD)" or "partner 'idle'"."""
+        if role in self.partners:
+            return f"partner '{self.config.drives(role)}'"
+        return self.controls.label(role)
+
+    @property
+    def source(self) -> str:
+        """The episode files' ``source``: people at both ends, one partner, or only partners."""
+        return ("human", "robot", "synthetic")[len(self.partners)]
+
+    def participants(self) -> list[str]:
+        if self.config.participants is not None:
+            return [p.strip() for p in self.config.participants]
+        return [self.config.drives(r) if r in self.partners else "anonymous" for r in ("robot", "human")]
+
+    # -- episodes ------------------------------------------------------------------------
+
+    def _begin(self, scenario: Scenario) -> None:
+        self.scenario = scenario
+        self.env.reset(options={"scenario": scenario})
+        self.last_action = np.zeros(4)  # joint action of the last step, robot then human
+        self._return = 0.0
+        self.playing = True
+        for partner in self.partners.values():
+            partner.reset(scenario.to_dict())
+        if self.recorder is not None:
+            self.recorder.abort()  # a restarted episode is dropped
+            self.recorder.start(scenario, self._meta())
+
+    def _meta(self) -> dict[str, Any]:
+        devices = {role: self.label(role) for role in PEOPLE}
+        extra = {"episode": len(self.finished), "devices": devices, "map_set_arg": self.config.map_set,
+                 "fps": self.config.fps, "dead_zone": self.config.dead_zone, "max_steps": self.config.max_steps}
+        return {"source": self.source, "participants": self.participants(), "seed": self.config.seed, "extra": extra}
+
+    def _joint_action(self, held: Collection[int]) -> np.ndarray:
+        state = self.env.state[0]
+        t = self.env.steps * self.scenario.dt
+        last = {"robot": self.last_action[:2], "human": self.last_action[2:]}
+        action = {}
+        for role in PEOPLE:
+            partner = self.partners.get(role)
+            if partner is None:
+                action[role] = self.controls.force(role, held)
+                continue
+            other = last["human" if role == "robot" else "robot"]
+            sensed = other if getattr(partner, "wants_partner_force", False) else None
+            obs = observation(t, self.env.steps, state, last[role], sensed)
+            action[role] = checked_action(partner, partner.act(obs), role)
+        self.last_action = np.concatenate([action["robot"], action["human"]])
+        return self.last_action
+
+    def _summary(self, outcome: str, path: Path | None) -> dict[str, Any]:
+        return {
+            "index": len(self.finished),
+            "scenario": self.scenario.name,
+            "outcome": outcome,
+            "steps": self.env.steps,
+            "seconds": round(self.env.steps * self.scenario.dt, 4),
+            "return": self._return,
+            "initial_pose": self.env.trajectory[0][:3].tolist(),
+            "final_pose": self.env.state[0, :3].tolist(),
+            "file": None if path is None else str(path),
+        }
+
+    def unfinished(self) -> dict[str, Any] | None:
+        """Summary of the episode under way (never saved), or None if none has begun."""
+        if not self.playing or self.env.steps == 0:
+            return None
+        return self._summary("unfinished", None)
+
+    def _end(self, outcome: str) -> None:
+        path = None
+        if self.recorder is not None:
+            path = self.recorder.finish(outcome, self.env.state[0])
+        self.finished.append(self._summary(outcome, path))
+        self.playing = False
+        self._outcome_frames = max(1, round(OUTCOME_SECONDS * self.config.fps))
+
+    def quit(self) -> None:
+        """Stop; an unfinished episode is dropped, finished ones stay saved."""
+        self.running = False
+        if self.recorder is not None:
+            self.recorder.abort()
+
+    # -- one frame -----------------------------------------------------------------------
+
+    def _handle(self, event: Any) -> None:
+        self.controls.handle(event)
+        if event.type == pygame.QUIT:
+            self.quit()
+        elif event.type == pygame.KEYDOWN:
+            if event.key == pygame.K_ESCAPE:
+                self.quit()
+            elif event.key == pygame.K_p:
+                self.paused = not self.paused
+            elif event.key == pygame.K_r:
+                self._begin(self.scenario)
+            elif event.key == pygame.K_t:
+                self.trail = not self.trail
+
+    def tick(self, events: Sequence[Any], held_keys: Collection[int]) -> None:
+        """One frame: handle ``events`` (pygame events), then step the table with the forces
+        of the held keys (key codes), joysticks and partners, unless paused."""
+        self.frame += 1
+        self.messages = [(text, until) for text, until in self.messages if until >= self.frame]
+        for event in events:
+            self._handle(event)
+            if not self.running:
+                return
+        if self.paused or self.controls.disconnected:
+            return
+        if not self.playing:
+            self._outcome_frames -= 1
+            if self._outcome_frames <= 0:
+                if self.config.episodes is not None and len(self.finished) >= self.config.episodes:
+                    self.quit()
+                else:
+                    self._begin(self.map_set.sample(self._rng))
+            return
+        state = self.env.state[0].copy()
+        action = self._joint_action(held_keys)
+        _, reward, terminated, truncated, info = self.env.step(action)
+        self._return += reward
+        if self.recorder is not None:
+            self.recorder.record(state, action, reward, info["interaction_force"])
+        if terminated or truncated:
+            self._end("success" if info["success"] else info["collision"] or "timeout")
+
+    # -- drawing -------------------------------------------------------------------------
+
+    def hud_text(self) -> str:
+        """The lines at the top left: time, episode, last outcome, devices, keys, messages."""
+        n = self.config.episodes
+        episode = f"episode {len(self.finished) + self.playing}" + (f" of {n}" if n else "")
+        last = f"   last: {self.finished[-1]['outcome']}" if self.finished else ""
+        lines = [
+            f"t = {self.env.steps * self.scenario.dt:4.1f} s   {episode}   {self.scenario.name}{last}",
+            f"human (orange): {self.label('human')}   robot (blue): {self.label('robot')}",
+            HELP_LINE,
+        ]
+        return "\n".join(lines + [text for text, _ in self.messages])
+
+    def banner(self) -> list[str]:
+        """Big centred lines while the game waits: unplugged joystick, pause, or an outcome."""
+        if self.controls.disconnected:
+            ends = " and ".join(self.controls.disconnected)
+            return [f"joystick of the {ends} end unplugged", "plug one in, or press K for the keyboard"]
+        if self.paused:
+            return ["PAUSED", "press P to resume"]
+        if not self.playing:
+            last = self.finished[-1]
+            return [_OUTCOME_TEXT[last["outcome"]], f"after {last['seconds']:.1f} s"]
+        return []
+
+    def draw(self, surface: pygame.Surface, renderer: render.TableRenderer) -> None:
+        past = np.asarray(self.env.trajectory)[:, :3] if self.trail else None
+        overlays = render.Overlays(**{"past": past, **self.env.overlays})
+        renderer.draw(surface, self.scenario, self.env.state[0], overlays=overlays, text=self.hud_text())
+        lines = self.banner()
+        if lines:
+            _draw_banner(surface, lines, renderer.scale)
+
+
+_BANNER_FONTS: dict[int, Any] = {}
+
+
+def _draw_banner(surface: pygame.Surface, lines: list[str], scale: float) -> None:
+    size = max(12, round(BANNER_FONT_SIZE * scale))
+    if size not in _BANNER_FONTS:
+        pygame.font.init()
+        _BANNER_FONTS[size] = pygame.font.Font(None, size)
+    images = [_BANNER_FONTS[size].render(line, True, BANNER_TEXT) for line in lines]
+    pad = size // 2
+    width = max(img.get_width() for img in images) + 2 * pad
+    height = sum(img.get_height() for img in images) + 2 * pad
+    box = pygame.Surface((width, height), pygame.SRCALPHA)
+    box.fill(BANNER_BACKGROUND)
+    y = pad
+    for img in images:
+        box.blit(img, ((width - img.get_width()) // 2, y))
+        y += img.get_height()
+    sw, sh = surface.get_size()
+    surface.blit(box, ((sw - width) // 2, (sh - height) // 2))
+
+
+# -- the window ----------------------------------------------------------------------------
+
+
+def held_keys(pressed: Any) -> set[int]:
+    """The movement keys down in a ``pygame.key.get_pressed()`` result."""
+    return {key for key in MOVE_KEYS if pressed[key]}
+
+
+def _participants(text: str) -> tuple[str, ...]:
+    return tuple(text.split(","))
+
+
+_DESCRIPTION = """\
+Carry the table to the green X together, one simulation step (1/30 s) per frame.
+
+Ends: the human's orange disc (W A S D) and the robot's blue triangle (arrow keys). A held key
+pushes with full force. With joysticks (axes 0 and 1), the first controller drives the human end
+and the second the robot end; an end without one uses its keys until one is plugged in; an
+unplugged controller pauses the game until one is back or K is pressed (keyboard). Either end
+may be a partner program instead, e.g. --robot idle.
+
+Keys: Esc or closing the window quits, P pauses, R restarts the episode, T toggles the trail.
+Each episode ends at the goal, on a collision or at the step limit; its outcome shows for 1.5 s,
+then the next scenario of the map set starts. With --record, finished episodes are saved (one
+.npz each, written atomically); an episode cut short is not.
+"""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("play", help="carry the table in a window (keyboard or joysticks)")
-    p.set_defaults(func=lambda a: 0, command="play")
+    p = sub.add_parser("play", help="carry the table in a window (keyboard, joysticks or partners)",
+                       description=_DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--robot", default="keyboard", metavar="SPEC",
+                   help="who drives the robot's blue triangle end: keyboard (arrow keys, default), "
+                        "joystick, or a partner name / 'package.module:factory'")
+    p.add_argument("--human", default="keyboard", metavar="SPEC",
+                   help="who drives the human's orange disc end: keyboard (W A S D, default), "
+                        "joystick, or a partner")
+    p.add_argument("--map-set", default="train", help="map set name or YAML file (default: train)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the scenario sequence and partners (default: 0)")
+    p.add_argument("--episodes", type=int, default=None, metavar="N", help="stop after N finished episodes")
+    p.add_argument("--max-steps", type=int, default=MAX_STEPS,
+                   help=f"step limit of an episode (default: {MAX_STEPS}, about 33 s)")
+    p.add_argument("--fps", type=float, default=30.0,
+                   help="frames (= simulation steps) per second (default: 30, real time)")
+    p.add_argument("--scale", type=float, default=1.0, help="window scale (default: 1.0 = 1200 x 600)")
+    p.add_argument("--dead-zone", type=float, default=DEFAULT_DEAD_ZONE,
+                   help=f"joystick dead zone, a fraction of full deflection (default: {DEFAULT_DEAD_ZONE})")
+    p.add_argument("--record", type=Path, default=None, metavar="DIR",
+                   help="save every finished episode as an .npz file in DIR")
+    p.add_argument("--participants", type=_participants, default=None, metavar="ROBOT,HUMAN",
+                   help="ids of the people at the robot end and the human end, in that order "
+                        "(stored in recorded episodes)")
+    p.add_argument("--no-trail", dest="trail", action="store_false", help="start with the trail hidden (T toggles)")
+    p.add_argument("--json", action="store_true", help="print a JSON summary of the played episodes at the end")
+    p.set_defaults(func=run, command="play")
+
+
+def _config(args: argparse.Namespace) -> PlayConfig:
+    return PlayConfig(robot=args.robot, human=args.human, map_set=args.map_set, seed=args.seed,
+                      episodes=args.episodes, max_steps=args.max_steps, fps=args.fps,
+                      dead_zone=args.dead_zone, participants=args.participants, trail=args.trail)
+
+
+def _report(session: PlaySession, args: argparse.Namespace) -> None:
+    if args.json:
+        summary = {
+            "map_set": args.map_set,
+            "seed": args.seed,
+            "devices": {role: session.label(role) for role in PEOPLE},
+            "episodes": session.finished,
+            "unfinished": session.unfinished(),
+            "record_dir": None if args.record is None else str(args.record),
+        }
+        print(json.dumps(summary, indent=2))
+        return
+    for ep in session.finished:
+        saved = f" -> {ep['file']}" if ep["file"] else ""
+        print(f"{ep['scenario']}: {ep['outcome']} after {ep['seconds']:.1f} s{saved}")
+
+
+def run(args: argparse.Namespace) -> int:
+    config = _config(args)
+    recorder = EpisodeRecorder(args.record) if args.record is not None else None
+    session = PlaySession(config, recorder=recorder, log=lambda m: print(f"cocarry play: {m}", file=sys.stderr))
+    renderer = render.TableRenderer(session.map_set.window, scale=args.scale)
+    os.environ.setdefault("SDL_VIDEO_X11_WMCLASS", "cocarry")  # window class for WMs and xdotool
+    viewer = render.Viewer(renderer.size, fps=config.fps, title="cocarry play")
+    try:
+        while session.running:
+            session.draw(viewer.surface, renderer)
+            events = viewer.show()
+            session.tick(events, held_keys(pygame.key.get_pressed()))
+    except KeyboardInterrupt:
+        session.quit()
+        _report(session, args)
+        raise
+    finally:
+        session.quit()
+        viewer.close()
+    _report(session, args)
+    return 0
