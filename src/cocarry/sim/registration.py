@@ -12,5 +12,6 @@ def register_envs() -> None:
         gym.register(
             id=ENV_ID,
             entry_point="cocarry.sim.table_carry:TableCarryEnv",
+            vector_entry_point="cocarry.sim.vector:TableCarryVectorEnv",
             max_episode_steps=None,
         )

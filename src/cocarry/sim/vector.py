@@ -1,36 +1,37 @@
 """N independent tables as one Gymnasium 1.x vector env, stepped by a single BatchSim call.
 
-Each sub-environment is exactly one :class:`~cocarry.sim.table_carry.TableCarryEnv`: same joint
-action ``[robot_fx, robot_fy, human_fx, human_fy]``, 9-value observation, reward, termination
-(success or collision) and truncation (``max_steps``), and the same info keys, here as arrays
-with one row per table. All tables advance together in one compiled call; the Python work per
-step is a fixed number of numpy operations, whatever ``num_envs`` is.
+Each sub-environment behaves as one :class:`~cocarry.sim.table_carry.TableCarryEnv`: the same
+joint action ``[robot_fx, robot_fy, human_fx, human_fy]`` (Box(-1, 1, (4,), float32); values
+outside are clipped), 9-value observation, reward, termination (success or collision) and
+truncation (``max_steps``), and the same info keys, here as arrays with one row per table. All
+tables advance together in one compiled call; the Python work per step is a fixed number of
+numpy operations whatever ``num_envs`` is (plus a few per table that restarts).
 
 Scenes. Every scenario a table may use is packed once at construction: all configurations of
-the map set, or the ``scenarios`` given. Tables index into that pool (``scenario_index``), so
-an auto-reset only rewrites a few rows and never repacks anything.
+the map set, or the ``scenarios`` given. Tables index into that pool (:attr:`scenario_index`),
+so an auto-reset only rewrites a few rows and never repacks anything. New episodes draw their
+scenario with the env's seeded ``np_random``: ``sampling="uniform"`` (as ``MapSet.sample``) or
+``"cycle"`` (pool order; a full reset gives table i scenario ``i % len(pool)``, handy for
+evaluating every configuration once).
 
-Auto-reset: ``AutoresetMode.SAME_STEP``. A table that terminates or truncates is reset within
-the same ``step`` call: the returned observation and top-level info rows are those of its new
-episode (step 0, zero forces), while its last observation and info are under
-``infos["final_obs"]`` (an object array holding the (9,) observation for finished tables and
-None elsewhere) and ``infos["final_info"]`` (the info arrays of the finished step), each with
-its ``_final_obs`` / ``_final_info`` mask, as Gymnasium's ``SyncVectorEnv`` gives them in that
-mode. ``rewards``, ``terminations`` and ``truncations`` describe the finished step.
+Auto-reset: ``AutoresetMode.NEXT_STEP`` (``metadata["autoreset_mode"]``), Gymnasium's default
+and the mode its vector observation wrappers (``NormalizeObservation`` ...) require. The step
+on which a table terminates or truncates returns, for that table, its final observation,
+reward and info, as a single env would. On the next ``step`` call that table ignores its
+action and restarts: it returns the new episode's first observation, reward 0, terminated and
+truncated False and the reset info (step 0, at rest, zero forces).
 
-New episodes draw their scenario from the pool with the env's seeded ``np_random``:
-``sampling="uniform"`` (like ``MapSet.sample``) or ``"cycle"`` (pool order; a full reset gives
-table i scenario ``i % len(pool)``, handy for evaluating every configuration once).
-
-Info arrays (Gymnasium's dict-of-arrays form; every ``_key`` mask is one shared read-only
-array): ``table_pose`` (N, 3), ``table_velocity`` (N, 3), ``success`` (N,) bool, ``collision``
-(N,) object (None, "obstacle" or "wall"), ``interaction_force`` (N,), ``robot_force`` and
-``human_force`` (N, 2) (clipped, scaled), ``step`` (N,) int and ``scenario`` (N,) object (names).
+Info arrays (Gymnasium's dict-of-arrays form, every key with its ``_key`` mask): ``table_pose``
+(N, 3), ``table_velocity`` (N, 3), ``success`` (N,) bool, ``collision`` (N,) object (None,
+"obstacle" or "wall"), ``interaction_force`` (N,), ``robot_force`` and ``human_force`` (N, 2)
+(the applied, clipped and scaled forces), ``step`` (N,) int and ``scenario`` (N,) object
+(scenario names). Arrays that do not change between steps (the masks, all-False ``success``
+and all-None ``collision`` on steps where nothing ended, unchanged names) are shared and
+read-only; the others are new each step.
 """
 
 from __future__ import annotations
 
-import math
 from typing import Any, Sequence
 
 import numpy as np
@@ -39,8 +40,8 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from . import geometry
-from .batch import OBS_DIM, BatchSim
-from .dynamics import ACTION_DIM, STATE_DIM
+from .batch import BatchSim
+from .dynamics import ACTION_DIM, STATE_DIM, TWO_PI
 from .maps import MapSet, get_map_set, validate_scenario
 from .params import DEFAULT_PARAMS, TableParams
 from .scenario import Scenario
@@ -58,43 +59,39 @@ _COLLISION = np.array(
 )
 
 
-def _collision_names(outcome: np.ndarray) -> np.ndarray:
-    """The "collision" info column; only the few colliding rows are looked up (a new object
-    array is already all None, and indexing one row by row is what costs)."""
-    names = np.empty(len(outcome), dtype=object)
-    hit = np.flatnonzero((outcome == geometry.OBSTACLE) | (outcome == geometry.WALL))
-    names[hit] = _COLLISION[outcome[hit]]
-    return names
+def _frozen(arr: np.ndarray) -> np.ndarray:
+    arr.setflags(write=False)
+    return arr
 
 
 def _scenario_pool(map_set: str | MapSet, scenarios: Any) -> list[Scenario]:
-    """The scenarios tables may use: the given ones (checked) or every map-set configuration
-    (already checked when the set was loaded)."""
+    """The scenarios tables may use: the given ones or every configuration of the map set,
+    each checked once here (a table must not start in contact), not at every reset."""
     if scenarios is None:
-        ms = map_set if isinstance(map_set, MapSet) else get_map_set(map_set)
-        return ms.enumerate()
-    items = [scenarios] if isinstance(scenarios, (Scenario, dict)) else list(scenarios)
-    if not items:
-        raise ValueError("scenarios must hold at least one scenario")
-    pool = [coerce_scenario(s) for s in items]
+        pool = (map_set if isinstance(map_set, MapSet) else get_map_set(map_set)).enumerate()
+    else:
+        items = [scenarios] if isinstance(scenarios, (Scenario, dict)) else list(scenarios)
+        if not items:
+            raise ValueError("scenarios must hold at least one scenario")
+        pool = [coerce_scenario(s) for s in items]
     for sc in pool:
         validate_scenario(sc)
     return pool
 
 
 class TableCarryVectorEnv(VectorEnv):
-    """``num_envs`` tables in lockstep with same-step auto-reset (see the module docstring).
+    """``num_envs`` tables in lockstep with next-step auto-reset (see the module docstring).
 
     Args:
         num_envs: number of tables N.
         map_set: built-in set name, map file path or :class:`MapSet` to draw scenarios from.
-        scenarios: a Scenario (or its dict) or a sequence of them to use instead of the map set.
-        sampling: how new episodes pick a scenario: "uniform" or "cycle".
+        scenarios: a Scenario (or its dict) or a sequence of them, used instead of the map set.
+        sampling: how new episodes pick their scenario: "uniform" or "cycle".
         params, max_steps, interaction_penalty: as for ``TableCarryEnv``.
-        render_mode: must be None (this env does not render; use ``TableCarryEnv``).
+        render_mode: must be None (this env does not draw; render with ``TableCarryEnv``).
     """
 
-    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
     def __init__(
         self,
@@ -116,7 +113,7 @@ class TableCarryVectorEnv(VectorEnv):
         if render_mode is not None:
             raise ValueError(f"TableCarryVectorEnv does not render; render_mode must be None, "
                              f"got {render_mode!r}")
-        self.num_envs = int(num_envs)
+        n = self.num_envs = int(num_envs)
         self.sampling = sampling
         self.params = params
         self.max_steps = int(max_steps)
@@ -125,24 +122,26 @@ class TableCarryVectorEnv(VectorEnv):
         self.scenarios: list[Scenario] = _scenario_pool(map_set, scenarios)
         packed = geometry.PackedScenes.from_scenarios(self.scenarios)
         self._init_pose = np.stack([sc.table_init for sc in self.scenarios])
-        self._init_pose[:, 2] %= 2.0 * math.pi
+        self._init_pose[:, 2] %= TWO_PI  # as TableCarryEnv.reset does
         self._names = np.array([sc.name for sc in self.scenarios], dtype=object)
-        self._sim = BatchSim(packed, self.num_envs, params, interaction_penalty)
+        self._sim = BatchSim(packed, n, params, interaction_penalty)
 
         self.single_observation_space = observation_space(packed.window)
         self.single_action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), dtype=np.float32)
-        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.observation_space = batch_space(self.single_observation_space, n)
+        self.action_space = batch_space(self.single_action_space, n)
 
-        n = self.num_envs
         self._state = np.zeros((n, STATE_DIM))
         self._scene = np.zeros(n, dtype=np.int64)
-        self._scene_name = np.empty(n, dtype=object)  # names of the current scenarios
         self._steps = np.zeros(n, dtype=np.int64)
+        self._restart = np.zeros(n, dtype=bool)  # ended last step: restarts on the next
+        # Handed out in infos, so never written: replaced (copy, then edit) on resets.
+        self._scene_name = _frozen(np.empty(n, dtype=object))
+        self._all_rows = _frozen(np.ones(n, dtype=bool))
+        self._no_success = _frozen(np.zeros(n, dtype=bool))
+        self._no_collision = _frozen(np.empty(n, dtype=object))  # object arrays start as None
         self._next_scenario = 0  # the "cycle" sampler's position in the pool
         self._started = False
-        self._all_rows = np.ones(n, dtype=bool)
-        self._all_rows.setflags(write=False)
 
     @property
     def scenario_index(self) -> np.ndarray:
@@ -161,35 +160,37 @@ class TableCarryVectorEnv(VectorEnv):
         return idx
 
     def _start(self, rows: np.ndarray, scene: np.ndarray) -> None:
-        """Put tables ``rows`` at the start of scenario ``scene`` (pool indices), at rest."""
+        """Put tables ``rows`` at rest at the start of scenarios ``scene`` (pool indices)."""
         self._scene[rows] = scene
-        self._scene_name[rows] = self._names[scene]
+        names = self._scene_name.copy()
+        names[rows] = self._names[scene]
+        self._scene_name = _frozen(names)
         self._state[rows] = 0.0
         self._state[rows, :3] = self._init_pose[scene]
         self._steps[rows] = 0
 
-    def _info(self, rows: Any, outcome: np.ndarray, f_int: np.ndarray, action: np.ndarray) -> dict[str, np.ndarray]:
-        """Info arrays (no masks) for tables ``rows`` (a slice or indices) after a step with
-        the given outcome codes, interaction forces and joint actions."""
-        state = np.array(self._state[rows])
-        forces = np.clip(action, -1.0, 1.0) * self.params.force_scale
-        return {
+    def _info(self, outcome: np.ndarray, terminated: np.ndarray, f_int: np.ndarray,
+              forces: np.ndarray, mask: np.ndarray) -> dict[str, np.ndarray]:
+        """Info arrays for the tables as they are now, after a step with these outcome codes,
+        interaction forces and applied (N, 4) forces; ``mask`` marks the valid rows."""
+        success, collision = self._no_success, self._no_collision
+        if terminated.any():
+            success = outcome == geometry.SUCCESS
+            collision = np.empty(self.num_envs, dtype=object)
+            ended = np.flatnonzero(terminated)
+            collision[ended] = _COLLISION[outcome[ended]]
+        state = self._state.copy()
+        info = {
             "table_pose": state[:, :3],
             "table_velocity": state[:, 3:],
-            "success": outcome == geometry.SUCCESS,
-            "collision": _collision_names(outcome),
-            "interaction_force": np.array(f_int, dtype=np.float64),
+            "success": success,
+            "collision": collision,
+            "interaction_force": f_int,
             "robot_force": forces[:, :2],
             "human_force": forces[:, 2:],
-            "step": np.array(self._steps[rows]),
-            "scenario": self._scene_name[rows].copy(),
+            "step": self._steps.copy(),
+            "scenario": self._scene_name,
         }
-
-    def _reset_info(self, rows: Any, k: int) -> dict[str, np.ndarray]:
-        return self._info(rows, np.zeros(k, dtype=np.int8), np.zeros(k), np.zeros((k, ACTION_DIM)))
-
-    @staticmethod
-    def _with_masks(info: dict[str, Any], mask: np.ndarray) -> dict[str, Any]:
         info.update({f"_{key}": mask for key in INFO_KEYS})
         return info
 
@@ -199,8 +200,9 @@ class TableCarryVectorEnv(VectorEnv):
         """Start new episodes for all tables, or only for ``options["reset_mask"]`` ((N,) bool).
 
         ``options["scenario_index"]``: pool indices for the tables being reset (one per reset
-        table) instead of drawing them. ``seed`` re-seeds ``np_random`` (and restarts the
-        "cycle" order). Infos hold the reset tables' rows, marked by the ``_key`` masks.
+        table, in table order) instead of drawing them. ``seed`` re-seeds ``np_random`` (and,
+        on a full reset, restarts the "cycle" order). Infos describe the reset tables, marked by
+        the ``_key`` masks; the other tables' observations are their current ones.
         """
         super().reset(seed=seed)
         options = dict(options or {})
@@ -220,6 +222,7 @@ class TableCarryVectorEnv(VectorEnv):
                                  f"least one True, got {mask.dtype} {mask.shape}")
             if not self._started and not mask.all():
                 raise RuntimeError("the first reset() must reset every table (no reset_mask)")
+            mask = _frozen(mask.copy())
         rows = np.flatnonzero(mask)
         if chosen is None:
             scene = self._draw(len(rows))
@@ -228,71 +231,61 @@ class TableCarryVectorEnv(VectorEnv):
             if (scene.shape != rows.shape or not np.issubdtype(scene.dtype, np.integer)
                     or scene.min() < 0 or scene.max() >= len(self.scenarios)):
                 raise ValueError(f"scenario_index must hold {len(rows)} integers in "
-                                 f"[0, {len(self.scenarios)}), got {scene.tolist()}")
+                                 f"[0, {len(self.scenarios)}), got {np.asarray(chosen).tolist()}")
         self._start(rows, scene)
+        self._restart[rows] = False
         self._started = True
-        info = self._reset_info(slice(None), self.num_envs)
-        if not mask.all():
-            mask = mask.copy()
-            mask.setflags(write=False)
-        return self._sim.observe(self._state, self._scene), self._with_masks(info, mask)
+        n = self.num_envs
+        info = self._info(np.zeros(n, dtype=np.int8), np.zeros(n, dtype=bool), np.zeros(n),
+                          np.zeros((n, ACTION_DIM)), mask)
+        return self._sim.observe(self._state, self._scene), info
 
     # -- stepping ---------------------------------------------------------------------------
 
-    def _check_actions(self, actions: Any) -> np.ndarray:
+    def _actions(self, actions: Any) -> np.ndarray:
         a = np.asarray(actions, dtype=np.float64)
         if a.shape != (self.num_envs, ACTION_DIM):
             raise ValueError(
                 f"actions must have shape ({self.num_envs}, {ACTION_DIM}): one row "
                 f"[robot_fx, robot_fy, human_fx, human_fy] per table, got {a.shape}"
             )
-        finite = np.isfinite(a)
-        if not finite.all():
-            bad = np.flatnonzero(~finite.all(axis=1))
-            raise ValueError(f"actions contain NaN or inf for table(s) {bad[:10].tolist()}"
-                             + (" ..." if len(bad) > 10 else ""))
         return a
 
     def step(
         self, actions: Any
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
-        """Advance every table by one step; finished tables restart in the same call."""
+        """Advance every table by one step; tables that ended on the previous step restart
+        instead (their actions are ignored)."""
         if not self._started:
             raise RuntimeError("call reset() before step()")
-        a = self._check_actions(actions)
-        r = self._sim.advance(self._state, a, self._scene)
+        a = self._actions(actions)
+        try:
+            r = self._sim.advance(self._state, a, self._scene)
+        except ValueError:  # BatchSim checks finiteness; name the offending tables
+            bad = np.flatnonzero(~np.isfinite(a).all(axis=1))
+            if len(bad) == 0:
+                raise
+            more = " ..." if len(bad) > 10 else ""
+            raise ValueError(f"actions contain NaN or inf for table(s) {bad[:10].tolist()}{more}") from None
         self._state[:] = r.state
         self._steps += 1
         obs = r.obs.copy()
         rewards = r.reward.copy()
-        terminated = r.outcome != geometry.NONE
+        outcome = r.outcome
+        f_int = r.interaction_force.copy()
+        forces = np.clip(a, -1.0, 1.0) * self.params.force_scale
+        if self._restart.any():  # their step above is discarded
+            rows = np.flatnonzero(self._restart)
+            self._start(rows, self._draw(len(rows)))
+            obs[rows] = self._sim.observe(self._state[rows], self._scene[rows])
+            rewards[rows] = 0.0
+            outcome = outcome.copy()
+            outcome[rows] = geometry.NONE
+            f_int[rows] = 0.0
+            forces[rows] = 0.0
+        terminated = outcome != geometry.NONE
         truncated = self._steps >= self.max_steps
         truncated &= ~terminated
-        info = self._with_masks(self._info(slice(None), r.outcome, r.interaction_force, a), self._all_rows)
-        done = terminated | truncated
-        if done.any():
-            self._autoreset(done, obs, info)
+        np.logical_or(terminated, truncated, out=self._restart)
+        info = self._info(outcome, terminated, f_int, forces, self._all_rows)
         return obs, rewards, terminated, truncated, info
-
-    def _autoreset(self, done: np.ndarray, obs: np.ndarray, info: dict[str, Any]) -> None:
-        """Move the finished rows' observation and info to ``final_obs`` / ``final_info`` and
-        overwrite them (in place) with those of fresh episodes."""
-        rows = np.flatnonzero(done)
-        done.setflags(write=False)  # shared by the masks below (terminations are other arrays)
-        final_obs = np.empty(self.num_envs, dtype=object)  # object arrays start as None
-        for i in rows:
-            final_obs[i] = obs[i].copy()
-        final_info = {}
-        for key in INFO_KEYS:
-            value = info[key]
-            kept = np.empty_like(value) if value.dtype == object else np.zeros_like(value)
-            kept[rows] = value[rows]
-            final_info[key] = kept
-        self._start(rows, self._draw(len(rows)))
-        obs[rows] = self._sim.observe(self._state[rows], self._scene[rows])
-        for key, value in self._reset_info(rows, len(rows)).items():
-            info[key][rows] = value
-        info.update(
-            final_obs=final_obs, _final_obs=done,
-            final_info=self._with_masks(final_info, done), _final_info=done,
-        )
