@@ -108,15 +108,14 @@ class EpisodeRecorder:
         """Drop the episode being recorded."""
         self._scenario, self._meta, self._steps = None, {}, []
 
-    def finish(self, outcome: str, final_state: np.ndarray) -> Path:
-        """Validate and write the episode; returns its path. If writing fails the episode
-        stays in progress, so ``finish`` can be retried (or ``abort`` called)."""
+    def episode(self, outcome: str, final_state: np.ndarray) -> Episode:
+        """The episode recorded so far, validated, without writing it (it stays in progress)."""
         if not self.in_progress:
             raise RuntimeError("finish() before start()")
         if not self._steps:
             raise ValueError("finish(): no steps were recorded")
         states, actions, rewards, forces, plans = zip(*self._steps)
-        ep = Episode.from_rollout(
+        return Episode.from_rollout(
             self._scenario,
             np.array(states),
             np.array(actions),
@@ -127,7 +126,11 @@ class EpisodeRecorder:
             plans=list(plans) if any(p is not None for p in plans) else None,
             **self._meta,
         )
-        path = save_numbered(ep, self.out_dir, self.prefix)
+
+    def finish(self, outcome: str, final_state: np.ndarray) -> Path:
+        """Validate and write the episode; returns its path. If writing fails the episode
+        stays in progress, so ``finish`` can be retried (or ``abort`` called)."""
+        path = save_numbered(self.episode(outcome, final_state), self.out_dir, self.prefix)
         self.written.append(path)
         self.abort()
         return path

@@ -49,7 +49,7 @@ BANNER_BACKGROUND = (20, 20, 30, 190)
 BANNER_TEXT = (255, 255, 255)
 BANNER_FONT_SIZE = 40  # px at scale 1
 HELP_LINE = "Esc quit   P pause   R restart   T trail"
-_OUTCOME_TEXT = {
+OUTCOME_TEXT = {
     "success": "SUCCESS",
     "obstacle": "collision with an obstacle",
     "wall": "collision with the wall",
@@ -98,7 +98,9 @@ class PlaySession:
     ``tick(events, held_keys)`` is one frame: it handles the frame's pygame events and, unless
     the game is paused, advances the simulation one step. ``draw(surface, renderer)`` paints
     the current frame. ``open_joystick``/``joystick_count`` replace pygame's (tests), ``log``
-    receives every message to the players (the window prints them to stderr).
+    receives every message to the players (the window prints them to stderr). ``scenario``
+    sets the first episode's scenario instead of drawing it from the map set (with
+    ``episodes=1``: exactly one episode on it, as a user study's trial needs).
     """
 
     def __init__(
@@ -109,6 +111,7 @@ class PlaySession:
         open_joystick: Callable[[int], JoystickLike] | None = None,
         joystick_count: Callable[[], int] | None = None,
         log: Callable[[str], None] = lambda message: None,
+        scenario: Scenario | None = None,
     ) -> None:
         self.config = config
         self.recorder = recorder
@@ -138,7 +141,7 @@ class PlaySession:
         self.finished: list[dict[str, Any]] = []  # summaries of the finished episodes
         self.playing = False  # an episode is under way (False while its outcome is shown)
         self._outcome_frames = 0  # frames left to show an ended episode's outcome
-        self._begin(self.map_set.sample(self._rng))
+        self._begin(scenario if scenario is not None else self.map_set.sample(self._rng))
 
     # -- messages and labels -------------------------------------------------------------
 
@@ -300,7 +303,7 @@ class PlaySession:
             return ["PAUSED", "press P to resume"]
         if not self.playing:
             last = self.finished[-1]
-            return [_OUTCOME_TEXT[last["outcome"]], f"after {last['seconds']:.1f} s"]
+            return [OUTCOME_TEXT[last["outcome"]], f"after {last['seconds']:.1f} s"]
         return []
 
     def draw(self, surface: pygame.Surface, renderer: render.TableRenderer) -> None:
@@ -309,13 +312,13 @@ class PlaySession:
         renderer.draw(surface, self.scenario, self.env.state[0], overlays=overlays, text=self.hud_text())
         lines = self.banner()
         if lines:
-            _draw_banner(surface, lines, renderer.scale)
+            draw_banner(surface, lines, renderer.scale)
 
 
 _BANNER_FONTS: dict[int, Any] = {}
 
 
-def _draw_banner(surface: pygame.Surface, lines: list[str], scale: float) -> None:
+def draw_banner(surface: pygame.Surface, lines: list[str], scale: float) -> None:
     size = max(12, round(BANNER_FONT_SIZE * scale))
     if size not in _BANNER_FONTS:
         pygame.font.init()
