@@ -16,12 +16,14 @@ other agent's last applied action as a force sensor at its handle would read it 
 
 ``role`` says which handle it holds: "robot" = player 1 (triangle end), "human" = player 2
 (circle end). Partners are named on the command line either by a built-in name (see
-:data:`BUILTIN_PARTNERS`) or by import path ``package.module:factory``.
+:data:`BUILTIN_PARTNERS`) or by import path ``package.module:factory``, either optionally
+followed by factory options: ``vrnn?n_candidates=32&plan_every=3``.
 """
 
 from __future__ import annotations
 
 import importlib
+import math
 from typing import Any, Callable, Protocol, runtime_checkable
 
 import numpy as np
@@ -42,6 +44,11 @@ PartnerFactory = Callable[[str, np.random.Generator], Partner]
 # simulated people); users name their own by import path instead.
 BUILTIN_PARTNERS: dict[str, str] = {
     "idle": "cocarry.partners.basic:idle",
+    "sim-human": "cocarry.partners.simulated:sim_human",
+    "rrt": "cocarry.planners.rrt:rrt",
+    "rrt-central": "cocarry.planners.rrt:rrt_central",
+    "vrnn": "cocarry.planners.vrnn_planner:vrnn",
+    "vrnn-offline": "cocarry.planners.vrnn_planner:vrnn_offline",
 }
 
 
@@ -66,11 +73,34 @@ def resolve_factory(spec: str) -> PartnerFactory:
     return factory
 
 
+def split_spec(spec: str) -> tuple[str, dict[str, Any]]:
+    """``"name?key=value&key=value"`` -> (name, options); values are read as YAML scalars, so
+    ``n_candidates=32`` is an int and ``realtime=false`` a bool."""
+    import yaml
+
+    name, _, query = spec.partition("?")
+    options: dict[str, Any] = {}
+    for item in filter(None, query.split("&")):
+        key, eq, value = item.partition("=")
+        if not eq or not key.isidentifier():
+            raise PartnerError(f"partner {spec!r}: option {item!r} must look like key=value")
+        options[key] = yaml.safe_load(value)
+    return name, options
+
+
 def make_partner(spec: str, role: str, rng: np.random.Generator) -> Partner:
-    """Build a partner for ``role`` from a name or import path, checking the protocol."""
+    """Build a partner for ``role`` from a name or import path, optionally followed by
+    ``?key=value&...`` options passed to the factory as keyword arguments."""
     if role not in ROLES:
         raise PartnerError(f"role must be one of {ROLES}, got {role!r}")
-    partner = resolve_factory(spec)(role, rng)
+    name, options = split_spec(spec)
+    factory = resolve_factory(name)
+    try:
+        partner = factory(role, rng, **options)
+    except TypeError as exc:
+        if not options:
+            raise
+        raise PartnerError(f"partner {name!r} does not take options {sorted(options)}: {exc}") from exc
     if not isinstance(partner, Partner):
         raise PartnerError(f"partner {spec!r} for role {role!r} lacks reset(scenario) / act(obs)")
     return partner
@@ -79,23 +109,36 @@ def make_partner(spec: str, role: str, rng: np.random.Generator) -> Partner:
 def checked_action(partner: Any, action: Any, role: str) -> np.ndarray:
     """A partner's output as a float64 (2,) force in [-1, 1]; a wrong shape or NaN is an error
     naming the partner (never a NaN state later)."""
-    a = np.asarray(action, dtype=np.float64).reshape(-1)
-    if a.shape != (2,) or not np.all(np.isfinite(a)):
-        raise PartnerError(f"{role} partner {type(partner).__name__} returned {action!r}; expected 2 finite numbers")
-    return np.clip(a, -1.0, 1.0)
+    # plain floats: numpy's isfinite/clip cost microseconds on a 2-vector, every step
+    if type(action) is np.ndarray and action.ndim == 1 and action.dtype == np.float64:
+        a = action
+    else:
+        try:
+            a = np.asarray(action, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            a = np.zeros(0)
+    if a.shape == (2,):
+        x, y = a.tolist()
+        if math.isfinite(x) and math.isfinite(y):
+            return np.array((min(1.0, max(-1.0, x)), min(1.0, max(-1.0, y))))
+    raise PartnerError(f"{role} partner {type(partner).__name__} returned {action!r}; expected 2 finite numbers")
 
 
 def observation(
     t: float, step: int, state: np.ndarray, own_last_action: np.ndarray, partner_force: np.ndarray | None = None
 ) -> dict[str, Any]:
     """The ``obs`` dict a partner receives, from the table state row [x, y, th, vx, vy, om]."""
-    obs = {
-        "t": float(t),
-        "step": int(step),
-        "table_pose": np.asarray(state[:3], dtype=np.float64).copy(),
-        "table_velocity": np.asarray(state[3:6], dtype=np.float64).copy(),
-        "own_last_action": np.asarray(own_last_action, dtype=np.float64).copy(),
-    }
+    # one private copy of the row (pose and velocity are views of it); .copy() of a float64
+    # array is the cheap path, taken every step by the episode runner
+    if type(state) is np.ndarray and state.dtype == np.float64 and state.shape == (6,):
+        s = state.copy()
+    else:
+        s = np.array(state[:6], dtype=np.float64)
+    if type(own_last_action) is np.ndarray and own_last_action.dtype == np.float64:
+        own = own_last_action.copy()
+    else:
+        own = np.array(own_last_action, dtype=np.float64)
+    obs = {"t": float(t), "step": int(step), "table_pose": s[:3], "table_velocity": s[3:6], "own_last_action": own}
     if partner_force is not None:
         obs["partner_force"] = np.asarray(partner_force, dtype=np.float64).copy()
     return obs

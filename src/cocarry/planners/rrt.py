@@ -378,8 +378,9 @@ class _Tracking:
         self.tracker: paths.PathTracker | None = None
         self.last_result: Plan | None = None
 
-    def replan(self, pose: np.ndarray, seed: int, budget: float) -> None:
-        self.last_result = self.planner.plan(pose, seed, time_limit=budget, max_checks=self.max_checks)
+    def replan(self, pose: np.ndarray, seed: int, budget: float, max_checks: int | None = None) -> None:
+        checks = self.max_checks if max_checks is None else max_checks
+        self.last_result = self.planner.plan(pose, seed, time_limit=budget, max_checks=checks)
         if self.last_result.exact:
             self.tracker = paths.PathTracker(self.last_result.path, self.planner.config.rot_weight)
 
@@ -414,7 +415,8 @@ class RRTPartner:
         role, rng: the partner protocol's; ``rng`` seeds every plan.
         config: RRT settings.
         budget: seconds per replan (one frame by default); ``initial_budget`` for the plan at reset.
-        max_checks: optional validity-check cap per plan (deterministic searches).
+        max_checks: optional validity-check cap per plan (deterministic searches);
+            ``initial_max_checks`` for the plan at reset (default: ``max_checks``).
         replan_every: replan every this many steps.
         lookahead: px along the path to the waypoint.
         kp, normalize: controller gain(s) and force normalisation (:mod:`cocarry.planners.control`).
@@ -429,6 +431,7 @@ class RRTPartner:
         budget: float = FRAME_BUDGET,
         initial_budget: float = 1.0,
         max_checks: int | None = None,
+        initial_max_checks: int | None = None,
         replan_every: int = 1,
         lookahead: float = 20.0,
         kp: float | tuple[float, float, float] = TRACKING_KP,
@@ -444,13 +447,14 @@ class RRTPartner:
             raise ValueError(f"lookahead must be >= 0 px, got {lookahead!r}")
         self.role, self.rng, self.config = role, rng, config
         self.budget, self.initial_budget, self.max_checks = budget, initial_budget, max_checks
+        self.initial_max_checks = initial_max_checks
         self.replan_every, self.lookahead = replan_every, lookahead
         self.kp, self.normalize = kp, normalize
 
     def _start_tracking(self, scenario: Scenario) -> _Tracking:
         tracking = _Tracking(
             scenario, self.config, self.budget, self.max_checks, self.replan_every, self.lookahead)
-        tracking.replan(scenario.table_init, _draw_seed(self.rng), self.initial_budget)
+        tracking.replan(scenario.table_init, _draw_seed(self.rng), self.initial_budget, self.initial_max_checks)
         return tracking
 
     def _tracking_now(self) -> _Tracking | None:
@@ -562,11 +566,12 @@ class CentralRRT(RRTPartner):
         return None if self._state is None else self._state.tracking
 
 
-def rrt(role: str, rng: np.random.Generator) -> DecRRT:
-    """Factory for the built-in partner ``rrt`` (Dec-RRT, default settings)."""
-    return DecRRT(role, rng)
+def rrt(role: str, rng: np.random.Generator, **settings: Any) -> DecRRT:
+    """Factory for the built-in partner ``rrt`` (Dec-RRT; ``settings`` as :class:`DecRRT`)."""
+    return DecRRT(role, rng, **settings)
 
 
-def rrt_central(role: str, rng: np.random.Generator) -> CentralRRT:
-    """Factory for the built-in partner ``rrt-central`` (centralized RRT, default settings)."""
-    return CentralRRT(role, rng)
+def rrt_central(role: str, rng: np.random.Generator, **settings: Any) -> CentralRRT:
+    """Factory for the built-in partner ``rrt-central`` (centralized RRT; ``settings`` as
+    :class:`CentralRRT`)."""
+    return CentralRRT(role, rng, **settings)

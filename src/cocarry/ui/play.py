@@ -10,7 +10,8 @@ Every frame advances the simulation by one step of the scenario's dt (1/30 s): a
 Episodes end as the environment says (goal reached, collision, step limit); the outcome stays on
 screen for :data:`OUTCOME_SECONDS`, then the next scenario, drawn from ``--map-set`` with
 ``--seed``, starts. Keys: Esc (or closing the window) quits, P pauses, R restarts the episode,
-T shows or hides the trail, K hands an end whose joystick was unplugged to the keyboard.
+T shows or hides the trail, C and V a planner partner's sampled candidates and chosen plan (its
+per-cycle timing is on the HUD), K hands an end whose joystick was unplugged to the keyboard.
 
 With ``--record DIR`` every finished episode is written to DIR through the data layer's
 :class:`~cocarry.data.recorder.EpisodeRecorder` (one atomic ``.npz`` each); an episode cut
@@ -48,7 +49,7 @@ MESSAGE_SECONDS = 5.0
 BANNER_BACKGROUND = (20, 20, 30, 190)
 BANNER_TEXT = (255, 255, 255)
 BANNER_FONT_SIZE = 40  # px at scale 1
-HELP_LINE = "Esc quit   P pause   R restart   T trail"
+HELP_LINE = "Esc quit   P pause   R restart   T trail   C candidates   V plan"
 OUTCOME_TEXT = {
     "success": "SUCCESS",
     "obstacle": "collision with an obstacle",
@@ -138,6 +139,8 @@ class PlaySession:
         self.running = True
         self.paused = False
         self.trail = config.trail
+        self.show_candidates = True  # a planner partner's sampled futures (C toggles)
+        self.show_plan = True  # a planner partner's chosen plan (V toggles)
         self.finished: list[dict[str, Any]] = []  # summaries of the finished episodes
         self.playing = False  # an episode is under way (False while its outcome is shown)
         self._outcome_frames = 0  # frames left to show an ended episode's outcome
@@ -251,6 +254,10 @@ class PlaySession:
                 self._begin(self.scenario)
             elif event.key == pygame.K_t:
                 self.trail = not self.trail
+            elif event.key == pygame.K_c:
+                self.show_candidates = not self.show_candidates
+            elif event.key == pygame.K_v:
+                self.show_plan = not self.show_plan
 
     def tick(self, events: Sequence[Any], held_keys: Collection[int]) -> None:
         """One frame: handle ``events`` (pygame events), then step the table with the forces
@@ -276,7 +283,9 @@ class PlaySession:
         _, reward, terminated, truncated, info = self.env.step(action)
         self._return += reward
         if self.recorder is not None:
-            self.recorder.record(state, action, reward, info["interaction_force"])
+            robot = self.partners.get("robot")
+            plan = getattr(robot, "last_plan", None)
+            self.recorder.record(state, action, reward, info["interaction_force"], plan=plan)
         if terminated or truncated:
             self._end("success" if info["success"] else info["collision"] or "timeout")
 
@@ -292,7 +301,24 @@ class PlaySession:
             f"human (orange): {self.label('human')}   robot (blue): {self.label('robot')}",
             HELP_LINE,
         ]
+        for role, partner in self.partners.items():
+            d = getattr(partner, "diagnostics", None)
+            if d is not None and getattr(d, "cycles", 0):
+                lines.append(f"{role} planner: {d.plan_ms:5.1f} ms per cycle   {d.cycles} cycles   {d.skipped} skipped")
         return "\n".join(lines + [text for text, _ in self.messages])
+
+    def planner_overlays(self) -> dict[str, Any]:
+        """Sampled candidates and the chosen plan of partners that expose them."""
+        extras: dict[str, Any] = {}
+        for partner in self.partners.values():
+            d = getattr(partner, "diagnostics", None)
+            candidates = getattr(d, "candidates", None)
+            if self.show_candidates and candidates is not None:
+                extras["plans"] = tuple(candidates[:: max(1, len(candidates) // 16)])
+            plan = getattr(partner, "last_plan", None)
+            if self.show_plan and plan is not None:
+                extras["chosen"] = plan
+        return extras
 
     def banner(self) -> list[str]:
         """Big centred lines while the game waits: unplugged joystick, pause, or an outcome."""
@@ -308,7 +334,7 @@ class PlaySession:
 
     def draw(self, surface: pygame.Surface, renderer: render.TableRenderer) -> None:
         past = np.asarray(self.env.trajectory)[:, :3] if self.trail else None
-        overlays = render.Overlays(**{"past": past, **self.env.overlays})
+        overlays = render.Overlays(**{"past": past, **self.planner_overlays(), **self.env.overlays})
         renderer.draw(surface, self.scenario, self.env.state[0], overlays=overlays, text=self.hud_text())
         lines = self.banner()
         if lines:
@@ -358,7 +384,8 @@ and the second the robot end; an end without one uses its keys until one is plug
 unplugged controller pauses the game until one is back or K is pressed (keyboard). Either end
 may be a partner program instead, e.g. --robot idle.
 
-Keys: Esc or closing the window quits, P pauses, R restarts the episode, T toggles the trail.
+Keys: Esc or closing the window quits, P pauses, R restarts the episode, T toggles the trail,
+C and V a planner's candidates and plan.
 Each episode ends at the goal, on a collision or at the step limit; its outcome shows for 1.5 s,
 then the next scenario of the map set starts. With --record, finished episodes are saved (one
 .npz each, written atomically); an episode cut short is not.

@@ -100,6 +100,9 @@ class TrialSession(PlaySession):
     def hud_text(self) -> str:
         return f"{self.trial_text}   t = {self.env.steps * self.scenario.dt:4.1f} s"
 
+    def planner_overlays(self) -> dict:
+        return {}  # a planner's candidates or plan would give the condition away
+
     def banner(self) -> list[str]:
         if self.paused or self.controls.disconnected:
             return list(PAUSE_LINES)

@@ -1,0 +1,117 @@
+"""The episode runner: same results as the Gymnasium env, the obs it hands out, its checks."""
+
+import math
+
+import numpy as np
+import pytest
+
+from cocarry.data.rollout import run_episode
+from cocarry.partners.protocol import PartnerError
+from cocarry.partners.simulated import Population
+from cocarry.sim.maps import get_map_set
+from cocarry.sim.table_carry import TableCarryEnv
+
+TRAIN = get_map_set("train")
+
+
+class Scripted:
+    """Plays a fixed action sequence and records what it was shown."""
+
+    def __init__(self, actions, name="scripted", wants_partner_force=False):
+        self.actions = list(actions)
+        self.name = name
+        self.wants_partner_force = wants_partner_force
+        self.seen = []
+
+    def reset(self, scenario):
+        self.scenario = scenario
+
+    def act(self, obs):
+        self.seen.append(obs)
+        return self.actions[min(len(self.seen) - 1, len(self.actions) - 1)]
+
+
+def people(seed=0):
+    pop = Population(0)
+    return pop.person("p00", "robot", np.random.default_rng(seed)), pop.person("p01", "human", np.random.default_rng(seed + 1))
+
+
+def test_episode_is_exactly_what_the_env_gives():
+    sc = TRAIN[47]
+    ep = run_episode(sc, *people())
+    assert ep.outcome in ("success", "obstacle", "wall")
+    env = TableCarryEnv(scenario=sc)
+    env.reset()
+    states, rewards, f_int = [], [], []
+    for a in ep.actions:
+        states.append(env.state[0].copy())
+        _, r, terminated, truncated, info = env.step(a)
+        rewards.append(r)
+        f_int.append(info["interaction_force"])
+    np.testing.assert_array_equal(ep.states, np.array(states))
+    np.testing.assert_array_equal(ep.final_state, env.state[0])
+    np.testing.assert_array_equal(ep.rewards, rewards)
+    np.testing.assert_array_equal(ep.interaction_force, f_int)
+    assert terminated and not truncated
+    assert ep.success == info["success"]
+    assert info["collision"] == (None if ep.success else ep.outcome)
+
+
+def test_observations_own_actions_and_partner_force():
+    sc = TRAIN[5]
+    pushes = np.array([[0.5, 0.2], [2.0, -3.0], [0.1, 0.1]])  # the middle ones get clipped
+    robot = Scripted(pushes, "r", wants_partner_force=True)
+    human = Scripted(-pushes[::-1], "h")
+    ep = run_episode(sc, robot, human, max_steps=3)
+    assert ep.outcome == "timeout" and ep.n_steps == 3
+    assert robot.scenario == sc.to_dict()
+    for t, (ro, ho) in enumerate(zip(robot.seen, human.seen)):
+        assert ro["t"] == pytest.approx(t / 30) and ro["step"] == t
+        np.testing.assert_array_equal(ro["table_pose"], ep.states[t, :3])
+        np.testing.assert_array_equal(ho["table_velocity"], ep.states[t, 3:])
+        np.testing.assert_array_equal(ro["own_last_action"], ep.actions[t - 1, :2] if t else [0, 0])
+        np.testing.assert_array_equal(ro["partner_force"], ep.actions[t - 1, 2:] if t else [0, 0])
+        assert "partner_force" not in ho
+    assert ep.actions[1].tolist() == [1.0, -1.0, -1.0, 1.0]
+    assert ep.participants == ("r", "h") and ep.source == "synthetic"
+
+
+def test_obs_arrays_are_private_copies():
+    class Vandal(Scripted):
+        def act(self, obs):
+            obs["table_pose"][:] = np.nan
+            return super().act(obs)
+
+    ep = run_episode(TRAIN[5], Vandal([[0.4, 0.0]]), Scripted([[0.4, 0.0]]), max_steps=5)
+    assert np.isfinite(ep.states).all()
+
+
+@pytest.mark.parametrize("bad", [[np.nan, 0.0], [0.1, 0.2, 0.3], "left"])
+def test_a_broken_partner_is_named(bad):
+    with pytest.raises(PartnerError, match="human partner Scripted"):
+        run_episode(TRAIN[0], Scripted([[0.0, 0.0]]), Scripted([bad]), max_steps=3)
+
+
+def test_meta_and_max_steps():
+    ep = run_episode(TRAIN[0], Scripted([[0, 0]]), Scripted([[0, 0]]), max_steps=7,
+                     meta={"source": "robot", "participants": ("a", "b"), "seed": 5, "extra": {"k": 1}})
+    assert (ep.n_steps, ep.outcome, ep.source, ep.participants, ep.seed, ep.extra) == (7, "timeout", "robot", ("a", "b"), 5, {"k": 1})
+    assert ep.final_state[:3].tolist() == pytest.approx([*TRAIN[0].table_init[:2], math.fmod(3.14, 2 * math.pi)])
+    with pytest.raises(ValueError, match="meta"):
+        run_episode(TRAIN[0], Scripted([[0, 0]]), Scripted([[0, 0]]), meta={"colour": "red"})
+    with pytest.raises(ValueError, match="max_steps"):
+        run_episode(TRAIN[0], Scripted([[0, 0]]), Scripted([[0, 0]]), max_steps=0)
+
+
+def test_plans_of_a_planning_partner_are_recorded():
+    class Planner(Scripted):
+        last_plan = None
+
+        def act(self, obs):
+            t = obs["step"]
+            self.last_plan = None if t == 1 else np.full((4, 3), float(t))
+            return super().act(obs)
+
+    ep = run_episode(TRAIN[0], Planner([[0.2, 0.0]]), Scripted([[0.2, 0.0]]), max_steps=3)
+    assert ep.plans.shape == (3, 4, 3)
+    assert np.isnan(ep.plans[1]).all() and (ep.plans[2] == 2.0).all()
