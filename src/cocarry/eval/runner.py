@@ -87,6 +87,16 @@ def run_task(task: Task, out_dir: str | os.PathLike[str]) -> dict[str, Any]:
     return summary
 
 
+def _one_thread_per_worker() -> None:
+    """Pool workers share the cores: one compute thread each (numba, torch) avoids
+    oversubscription, where threads of different workers wait on each other."""
+    import numba
+    import torch
+
+    numba.set_num_threads(1)
+    torch.set_num_threads(1)
+
+
 def _run_local(tasks: Sequence[Task], out_dir: Path, workers: int, on_done: Callable[[dict], None]) -> None:
     if workers <= 1:
         for task in tasks:
@@ -94,7 +104,7 @@ def _run_local(tasks: Sequence[Task], out_dir: Path, workers: int, on_done: Call
         return
     # spawn, not fork: torch and numba threads do not survive a fork reliably
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_one_thread_per_worker) as pool:
         futures = [pool.submit(run_task, task, out_dir) for task in tasks]
         try:
             for fut in as_completed(futures):
@@ -115,7 +125,7 @@ def _run_ray(tasks: Sequence[Task], out_dir: Path, address: str | None, on_done:
         ray.init(address=address, num_cpus=None if address else os.cpu_count(),
                  include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
     try:
-        remote = ray.remote(run_task)
+        remote = ray.remote(num_cpus=1, runtime_env={"env_vars": {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}})(run_task)
         pending = [remote.remote(task, str(out_dir)) for task in tasks]
         while pending:
             done, pending = ray.wait(pending, num_returns=1)

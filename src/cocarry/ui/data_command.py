@@ -1,21 +1,38 @@
-"""``cocarry data``: build and inspect demonstration datasets.
+"""``cocarry data``: build, inspect, replay, import and export demonstration datasets.
+
+Examples::
+
+    cocarry data build --out /tmp/cocarry_default --seed 0
+    cocarry data info /tmp/cocarry_default --plot dist.png
+    cocarry data replay /tmp/cocarry_default/train/ep-000000-*.npz --gif ep.gif
+    cocarry data import-reference ref/*.npz --out /tmp/ref_data --split train
+    cocarry data export-minari /tmp/cocarry_default --split train --id cocarry/train-v0 --root /tmp/minari
+    cocarry data load-minari --id cocarry/train-v0 --root /tmp/minari --out /tmp/back
 
 Each action is one function decorated with :func:`action`, which adds its parser to the
-``data`` subcommand and points it at a ``run`` callable; adding an action (``info``, ``replay``,
-``import``, ``export``...) is one such function::
+``data`` subcommand and points it at a ``run`` callable; adding an action is one such function::
 
     @action
     def _info(sub):
         p = sub.add_parser("info", help="...")
         p.add_argument("dir")
         return run_info          # run_info(args) -> exit code
+
+Exit codes follow :mod:`cocarry.ui.cli`: 0 done, 2 bad usage or input (the message names the
+file and the fix), 1 the job ran but produced nothing (e.g. every file skipped as bad).
+The data layer is imported inside each ``run`` so ``cocarry --help`` stays quick.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-from typing import Callable
+import math
+import os
+import sys
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Callable
 
 _ACTIONS: list[Callable[[argparse._SubParsersAction], Callable[[argparse.Namespace], int]]] = []
 
@@ -28,8 +45,9 @@ def action(add: Callable[[argparse._SubParsersAction], Callable[[argparse.Namesp
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("data", help="build and inspect demonstration datasets",
-                       description="Build and inspect demonstration datasets.")
+    p = sub.add_parser("data", help="build, inspect, replay, import and export demonstration datasets",
+                       description=__doc__.split("Each action")[0].replace("``", "").replace("::", ":"),
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     actions = p.add_subparsers(title="actions", metavar="ACTION")
     for add in _ACTIONS:
         before = set(actions.choices)
@@ -75,4 +93,452 @@ def _run_build(args: argparse.Namespace) -> int:
         print(f"dataset in {args.out} (seed {summary['seed']}): {counts}")
         print(f"dyad success rate {overall['success_rate']:.1%} ({overall['demonstrations']} demonstrations "
               f"in {overall['attempts']} attempts; failures {overall['failures']})")
+    return 0
+
+
+# ------------------------------------------------------------------------------ shared helpers
+
+
+def _positive(name: str, value: float | None) -> None:
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a number > 0, got {value!r}")
+
+
+def _check_split_arg(split: str) -> str:
+    """``--split`` as a known split (a ValueError listing the choices otherwise)."""
+    from cocarry.data.dataset import SPLITS
+
+    if split not in SPLITS:
+        raise ValueError(f"--split: unknown split {split!r}; choose one of {', '.join(SPLITS)}")
+    return split
+
+
+def _existing_manifest(root: Path) -> dict[str, Any] | None:
+    """The manifest of an output dataset directory, None if it has none; a broken one raises
+    before anything is written into the directory."""
+    from cocarry.data.dataset import MANIFEST, read_manifest
+
+    return read_manifest(root) if (root / MANIFEST).exists() else None
+
+
+def _update_manifest(root: Path, manifest: dict[str, Any] | None, origin: str) -> None:
+    """After adding episodes: refresh the counts of ``manifest`` (its other fields are kept), or
+    write a first manifest recording ``origin`` when the directory had none."""
+    from cocarry.data.dataset import write_manifest
+
+    if manifest is None:
+        write_manifest(root, seed=None, config={"origin": origin})
+        return
+    kept = {k: v for k, v in manifest.items() if k not in ("seed", "config", "counts")}
+    write_manifest(root, seed=manifest.get("seed"), config=manifest.get("config"), **kept)
+
+
+def _print_json(payload: Any) -> None:
+    print(json.dumps(payload, indent=2))
+
+
+# ------------------------------------------------------------------------------ info
+
+
+@action
+def _info(sub: argparse._SubParsersAction) -> Callable[[argparse.Namespace], int]:
+    p = sub.add_parser(
+        "info",
+        help="summarise a dataset directory (counts, success, durations, routes, fluency)",
+        description="Summarise a dataset: episodes and steps per split, sources, outcomes, success "
+        "rate, durations, route classes per map (which side of each obstacle the table passed), "
+        "speed, interaction force and idle shares. A corrupt episode file is an error unless "
+        "--skip-bad is given.",
+    )
+    p.add_argument("dir", type=Path, help="dataset directory (with train/, val/, ... splits)")
+    p.add_argument("--json", action="store_true", help="print the full summary as JSON")
+    p.add_argument("--skip-bad", action="store_true", help="list corrupt episode files and summarise the rest")
+    p.add_argument("--plot", type=Path, metavar="PNG",
+                   help="also write a PNG of the distributions per split (completion time, speed, "
+                   "|interaction force|, idle shares)")
+    return _run_info
+
+
+def _run_info(args: argparse.Namespace) -> int:
+    from cocarry.data.dataset import MANIFEST, SPLITS, dataset_info, load_split
+    from cocarry.data.routes import route_class
+
+    root: Path = args.dir
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: no such dataset directory")
+    if not (root / MANIFEST).exists() and not any((root / s).is_dir() for s in SPLITS):
+        raise ValueError(f"{root}: not a cocarry dataset (no {MANIFEST} and no {'/, '.join(SPLITS)}/ directories)")
+    info = dataset_info(root, route_classifier=route_class)
+    bad = info["bad_files"]
+    if bad and not args.skip_bad:
+        raise ValueError(f"{len(bad)} bad episode file(s), the first: {bad[0]['error']}. Pass --skip-bad "
+                         "to list them and summarise the other episodes (or remove them)")
+    if args.plot is not None:
+        by_split = {s: load_split(root, s, skip_bad=True) for s in SPLITS}
+        info["plot"] = str(_plot_distributions(by_split, args.plot))
+    if args.json:
+        _print_json(info)
+    else:
+        _print_info(info)
+    return 0
+
+
+def _fmt(value: float | None, spec: str) -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def _fmt_stats(stats: dict[str, float] | None) -> str:
+    return "-" if stats is None else f"{stats['mean']:.1f}±{stats['std']:.1f}"
+
+
+def _fmt_counts(counts: dict[str, int]) -> str:
+    return ", ".join(f"{k}: {v}" for k, v in counts.items()) or "-"
+
+
+def _print_info(info: dict[str, Any]) -> None:
+    from rich import box
+    from rich.console import Console
+    from rich.table import Table
+
+    def table(title: str, *columns: str) -> Table:
+        t = Table(title=title, box=box.SIMPLE_HEAD, pad_edge=False, collapse_padding=True,
+                  title_justify="left")
+        for i, col in enumerate(columns):
+            t.add_column(col, justify="left" if i == 0 else "right")
+        return t
+
+    console = Console(highlight=False, soft_wrap=True)  # long paths stay whole (copyable)
+    manifest = info["manifest"]
+    if manifest is None:
+        console.print(f"dataset {info['root']} (no manifest)")
+    else:
+        console.print(f"dataset {info['root']}: seed {manifest.get('seed')}, cocarry "
+                      f"{manifest.get('cocarry_version')}, created {manifest.get('created')}")
+    rows = [*info["per_split"].items(), ("all", info)]
+    main = table("episodes per split (durations mean±sd; to goal: successful episodes only)",
+                 "split", "episodes", "steps", "success", "time s", "to goal s", "px/s", "mean |F|")
+    for split, s in rows:
+        main.add_row(split, str(s["episodes"]), str(s["steps"]), _fmt(s["success_rate"], ".1%"),
+                     _fmt_stats(s["duration_s"]), _fmt_stats(s["success_duration_s"]),
+                     _fmt(s["mean_speed_px_s"], ".1f"), _fmt(s["mean_abs_interaction_force"], ".1f"))
+    console.print(main)
+    fluency = table("share of steps (idle: |action| < 0.05)", "split", "robot idle", "human idle", "both idle",
+                    "both acting")
+    for split, s in rows:
+        shares = (s["idle_fraction"].get(k) for k in ("robot_idle", "human_idle", "functional_delay", "concurrent"))
+        fluency.add_row(split, *(_fmt(v, ".1%") for v in shares))
+    console.print(fluency)
+    console.print(f"sources: {_fmt_counts(info['sources'])}")
+    console.print(f"outcomes: {_fmt_counts(info['outcomes'])}")
+    console.print(f"map sets: {_fmt_counts(info['per_map_set'])}")
+    routes = table("route classes per map (a/b: passed above/below each obstacle in x order, ?: not reached)",
+                   "map", "episodes", "route classes")
+    routes.columns[2].justify = "left"
+    for name, classes in (info["route_classes"] or {}).items():
+        routes.add_row(name or "(unnamed)", str(info["per_map"].get(name, 0)), _fmt_counts(classes))
+    if routes.row_count:
+        console.print(routes)
+    if info["bad_files"]:
+        console.print(f"skipped {len(info['bad_files'])} bad episode file(s):")
+        for b in info["bad_files"]:
+            console.print(f"  {b['error']}", markup=False)
+
+
+def _plot_distributions(by_split: dict[str, list], path: Path) -> Path:
+    """Box plots per split of completion time (successful episodes), per-step speed and
+    |interaction force|, and per-episode idle shares; written atomically as a PNG."""
+    import numpy as np
+    from matplotlib.figure import Figure
+
+    from cocarry.atomic import atomic_write
+    from cocarry.data.dataset import fluency_flags
+
+    names = [s for s, eps in by_split.items() if eps]
+    if not names:
+        raise ValueError(f"--plot {path}: the dataset has no loadable episodes to plot")
+    fig = Figure(figsize=(11, 7), layout="constrained")
+    axes = fig.subplots(2, 2)
+
+    def boxes(ax: Any, data: list[np.ndarray], title: str, ylabel: str, unit: str) -> None:
+        keep = [(n, d) for n, d in zip(names, data) if len(d)]
+        if keep:
+            ax.boxplot([d for _, d in keep], showfliers=False)
+            ax.set_xticks(range(1, len(keep) + 1), [f"{n}\n({len(d)} {unit})" for n, d in keep])
+        ax.set_title(title)
+        ax.set_ylabel(ylabel)
+
+    eps = [by_split[n] for n in names]
+    boxes(axes[0, 0], [np.array([e.duration for e in es if e.success]) for es in eps],
+          "completion time (successful episodes)", "s", "episodes")
+    boxes(axes[0, 1], [np.concatenate([np.hypot(e.states[:, 3], e.states[:, 4]) for e in es]) for es in eps],
+          "table speed (per step)", "px/s", "steps")
+    boxes(axes[1, 0], [np.concatenate([np.abs(e.interaction_force) for e in es]) for es in eps],
+          "|interaction force| (per step)", "force x px", "steps")
+    ax = axes[1, 1]
+    kinds = (("robot_idle", "robot idle", "tab:blue"), ("human_idle", "human idle", "tab:orange"),
+             ("functional_delay", "both idle", "tab:gray"))
+    for k, (key, label, color) in enumerate(kinds):
+        shares = [[float(fluency_flags(e.actions)[key].mean()) for e in es] for es in eps]
+        positions = [i * (len(kinds) + 1) + k + 1 for i in range(len(names))]
+        art = ax.boxplot(shares, positions=positions, widths=0.8, showfliers=False, patch_artist=True,
+                         medianprops={"color": "black"})
+        for box in art["boxes"]:
+            box.set_facecolor(color)
+        ax.plot([], [], color=color, linewidth=6, label=label)
+    ax.set_xticks([i * (len(kinds) + 1) + 2 for i in range(len(names))], names)
+    ax.set_title("idle share of each episode's steps")
+    ax.set_ylabel("share of steps")
+    ax.legend(fontsize="small")
+    fig.suptitle("dataset distributions per split")
+    return atomic_write(path, lambda fh: fig.savefig(fh, format="png", dpi=100))
+
+
+# ------------------------------------------------------------------------------ replay
+
+
+@action
+def _replay(sub: argparse._SubParsersAction) -> Callable[[argparse.Namespace], int]:
+    p = sub.add_parser(
+        "replay",
+        help="show an episode file in a window at its real speed, or write it as a GIF",
+        description="Replay an episode file: in a pygame window at its real speed (the recorded "
+        "plans, if any, drawn as the chosen plan; Esc or closing the window quits), or as a GIF "
+        "with --gif. Without a display (no DISPLAY / WAYLAND_DISPLAY, or SDL's dummy driver) the "
+        "GIF is written next to the episode file unless --gif names another path.",
+    )
+    p.add_argument("file", type=Path, help="episode file (.npz)")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--gif", type=Path, metavar="OUT.gif", help="write a GIF instead of opening a window")
+    mode.add_argument("--window", action="store_true",
+                      help="open the window even where no display is detected (e.g. a custom SDL driver)")
+    p.add_argument("--scale", type=float, help="screen pixels per world pixel (default 1 in a window, 0.5 in a GIF)")
+    p.add_argument("--every", type=int, help="show every K-th step (default 1 in a window, 2 in a GIF)")
+    p.add_argument("--fps", type=float, help="frames per second (default real time: 1 / (dt * every))")
+    p.add_argument("--hold", action="store_true", help="window: keep the last frame up until Esc or close")
+    p.add_argument("--json", action="store_true", help="print what was shown or written as JSON")
+    return _run_replay
+
+
+def _has_display() -> bool:
+    """Whether a window could appear: not under SDL's dummy/offscreen drivers, and on X11/
+    Wayland systems only with DISPLAY or WAYLAND_DISPLAY set."""
+    if os.environ.get("SDL_VIDEODRIVER", "").lower() in ("dummy", "offscreen"):
+        return False
+    if sys.platform.startswith(("linux", "freebsd", "openbsd", "netbsd")):
+        return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    return True
+
+
+def _plan_overlays(ep: Any) -> list[Any]:
+    """One overlay per pose (T + 1): the plan recorded at that step as ``chosen``, else None."""
+    import numpy as np
+
+    from cocarry.sim.render import Overlays
+
+    out: list[Any] = [None] * (ep.n_steps + 1)
+    if ep.plans is not None:
+        for t, plan in enumerate(ep.plans):
+            if np.isfinite(plan).all():
+                out[t] = Overlays(chosen=plan)
+    return out
+
+
+def _run_replay(args: argparse.Namespace) -> int:
+    from cocarry.data.episode import load_episode
+    from cocarry.sim.render import render_episode_gif
+
+    _positive("--scale", args.scale)
+    _positive("--fps", args.fps)
+    if args.every is not None and args.every < 1:
+        raise ValueError(f"--every must be an integer >= 1, got {args.every}")
+    ep = load_episode(args.file)
+    gif = args.gif
+    if gif is None and not args.window and not _has_display():
+        gif = args.file.with_suffix(".gif")
+        print(f"cocarry data replay: no display, writing {gif} (--gif chooses the path)", file=sys.stderr)
+    if gif is not None:
+        every = args.every or 2
+        render_episode_gif(ep.scenario, ep.poses, gif, scale=args.scale or 0.5, every=every,
+                           overlays=_plan_overlays(ep), fps=args.fps)
+        result = {"file": str(args.file), "mode": "gif", "gif": str(gif), "frames": len(_frame_steps(ep, every)),
+                  "completed": True}
+    else:
+        every = args.every or 1
+        shown, completed = _replay_window(ep, args.scale or 1.0, every, args.fps or 1.0 / (ep.dt * every), args.hold)
+        result = {"file": str(args.file), "mode": "window", "gif": None, "frames": shown, "completed": completed}
+    if args.json:
+        _print_json(result)
+    elif gif is not None:
+        print(f"wrote {gif} ({result['frames']} frames)")
+    else:
+        print(f"showed {shown} frames of {args.file}" + ("" if completed else " (quit early)"))
+    return 0
+
+
+def _frame_steps(ep: Any, every: int) -> list[int]:
+    """Indices of the poses shown: every ``every``-th one and the last."""
+    steps = list(range(0, ep.n_steps + 1, every))
+    return steps if steps[-1] == ep.n_steps else [*steps, ep.n_steps]
+
+
+def _replay_window(ep: Any, scale: float, every: int, fps: float, hold: bool) -> tuple[int, bool]:
+    """Play ``ep`` in a window; returns (frames shown, whether it played to the end)."""
+    import pygame
+
+    from cocarry.sim.render import Overlays, TableRenderer, Viewer
+
+    def quit_requested(events: list[Any]) -> bool:
+        return viewer.closed_by_user or any(e.type == pygame.KEYDOWN and e.key == pygame.K_ESCAPE for e in events)
+
+    scenario, poses, overlays = ep.scenario, ep.poses, _plan_overlays(ep)
+    renderer = TableRenderer(scenario.window, scale=scale)
+    try:
+        viewer = Viewer(renderer.size, fps=fps, title=f"cocarry replay: {scenario.name or 'episode'}")
+    except pygame.error as exc:
+        raise ValueError(f"cannot open a window ({exc}); pass --gif OUT.gif to write a GIF instead") from None
+    shown = 0
+    try:
+        steps = _frame_steps(ep, every)
+        for i in steps:
+            text = f"t = {i * ep.dt:.1f} s"
+            if i == steps[-1]:
+                text += f"\n{ep.outcome}" + (" - Esc to quit" if hold else "")
+            renderer.draw(viewer.surface, scenario, poses[i],
+                          overlays=replace(overlays[i] or Overlays(), past=poses[: i + 1]), text=text)
+            shown += 1
+            if quit_requested(viewer.show()):
+                return shown, i == steps[-1]
+        while hold and not quit_requested(viewer.show()):
+            pass
+    finally:
+        viewer.close()
+    return shown, True
+
+
+# ------------------------------------------------------------------------------ import-reference
+
+
+@action
+def _import_reference(sub: argparse._SubParsersAction) -> Callable[[argparse.Namespace], int]:
+    p = sub.add_parser(
+        "import-reference",
+        help="import the reference implementation's demonstration files into a dataset",
+        description="Import the reference repository's processed per-episode .npz files (and its "
+        "per-step .pkl trajectories, only with --trust-pickle: unpickling runs code from the "
+        "file) into one split of a cocarry dataset directory, as ref-<index>-<name>.npz. A bad "
+        "file stops the import with nothing written, unless --skip-bad is given.",
+    )
+    p.add_argument("files", nargs="+", type=Path, metavar="FILE", help="reference .npz / .pkl files")
+    p.add_argument("--out", type=Path, required=True, help="dataset directory (created; existing episodes are kept)")
+    p.add_argument("--split", default="train", help="split to import into (default train)")
+    p.add_argument("--trust-pickle", action="store_true", help="allow .pkl files (only from a source you trust)")
+    p.add_argument("--skip-bad", action="store_true", help="skip (and list) files that cannot be imported")
+    p.add_argument("--map-set", default="", help="map set name to record on the imported episodes")
+    p.add_argument("--json", action="store_true", help="print the imported and skipped files as JSON")
+    return _run_import_reference
+
+
+def _run_import_reference(args: argparse.Namespace) -> int:
+    from cocarry.data.dataset import create_dataset_dir, episode_files, split_counts, split_dir
+    from cocarry.data.episode import EpisodeError
+    from cocarry.data.reference_import import PickleRefusedError, import_reference_files
+
+    split = _check_split_arg(args.split)
+    manifest = _existing_manifest(args.out)
+    target = split_dir(create_dataset_dir(args.out), split)
+    before = set(episode_files(args.out, split))
+    bad: list[EpisodeError] = []
+    try:
+        written = import_reference_files(args.files, target, trust_pickle=args.trust_pickle, skip_bad=args.skip_bad,
+                                         bad=bad, map_set=args.map_set)
+    except PickleRefusedError:
+        raise
+    except EpisodeError as exc:
+        for path in set(episode_files(args.out, split)) - before:  # all or nothing
+            path.unlink(missing_ok=True)
+        raise ValueError(f"{exc}; nothing was imported (pass --skip-bad to import the other files)") from None
+    if written:
+        _update_manifest(args.out, manifest, "reference-import")
+    result = {"out": str(args.out), "split": split, "imported": [str(p) for p in written],
+              "skipped": [{"path": str(e.path), "error": str(e)} for e in bad], "counts": split_counts(args.out)}
+    if args.json:
+        _print_json(result)
+    else:
+        print(f"imported {len(written)} of {len(args.files)} file(s) into {target}")
+        for e in bad:
+            print(f"  skipped {e}")
+    return 0 if written else 1
+
+
+# ------------------------------------------------------------------------------ Minari
+
+
+@action
+def _export_minari(sub: argparse._SubParsersAction) -> Callable[[argparse.Namespace], int]:
+    p = sub.add_parser(
+        "export-minari",
+        help="export one split as a Minari dataset under a local root",
+        description="Export one split of a dataset directory as the Minari dataset DATASET_ID "
+        "(namespace/name-v<version>) under the local directory MINARI_ROOT; nothing goes to "
+        "~/.minari or the network. Corrupt episode files are an error (see `data info --skip-bad`).",
+    )
+    p.add_argument("dir", type=Path, help="dataset directory")
+    p.add_argument("--split", required=True, help="split to export (train, val, test_holdout, unseen_map)")
+    p.add_argument("--id", required=True, dest="dataset_id", metavar="DATASET_ID", help="e.g. cocarry/train-v0")
+    p.add_argument("--root", required=True, type=Path, metavar="MINARI_ROOT", help="local Minari datasets directory")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    return _run_export_minari
+
+
+def _run_export_minari(args: argparse.Namespace) -> int:
+    from cocarry.data.dataset import episode_files
+    from cocarry.data.minari_export import export_split_to_minari
+
+    split = _check_split_arg(args.split)
+    if not args.dir.is_dir():
+        raise FileNotFoundError(f"{args.dir}: no such dataset directory")
+    if not episode_files(args.dir, split):
+        raise ValueError(f"{args.dir / split}: no episode files to export (is --split right?)")
+    path = export_split_to_minari(args.dir, split, args.dataset_id, args.root)
+    result = {"dataset_id": args.dataset_id, "path": str(path), "split": split,
+              "episodes": len(episode_files(args.dir, split))}
+    if args.json:
+        _print_json(result)
+    else:
+        print(f"exported {result['episodes']} episode(s) of {args.dir / split} as {args.dataset_id} -> {path}")
+    return 0
+
+
+@action
+def _load_minari(sub: argparse._SubParsersAction) -> Callable[[argparse.Namespace], int]:
+    p = sub.add_parser(
+        "load-minari",
+        help="read a Minari dataset written by export-minari back into a dataset directory",
+        description="Read the Minari dataset DATASET_ID under the local directory MINARI_ROOT "
+        "(written by `cocarry data export-minari`) into one split of a dataset directory.",
+    )
+    p.add_argument("--id", required=True, dest="dataset_id", metavar="DATASET_ID", help="e.g. cocarry/train-v0")
+    p.add_argument("--root", required=True, type=Path, metavar="MINARI_ROOT", help="local Minari datasets directory")
+    p.add_argument("--out", required=True, type=Path, help="dataset directory (created; existing episodes are kept)")
+    p.add_argument("--split", default="train", help="split to write into (default train)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    return _run_load_minari
+
+
+def _run_load_minari(args: argparse.Namespace) -> int:
+    from cocarry.data.dataset import add_episode, create_dataset_dir, split_counts
+    from cocarry.data.minari_export import load_minari
+
+    split = _check_split_arg(args.split)
+    manifest = _existing_manifest(args.out)
+    episodes = load_minari(args.dataset_id, args.root)
+    create_dataset_dir(args.out)
+    written = [add_episode(args.out, split, ep, prefix="minari") for ep in episodes]
+    _update_manifest(args.out, manifest, f"minari:{args.dataset_id}")
+    result = {"dataset_id": args.dataset_id, "out": str(args.out), "split": split,
+              "written": [str(p) for p in written], "counts": split_counts(args.out)}
+    if args.json:
+        _print_json(result)
+    else:
+        print(f"wrote {len(written)} episode(s) of {args.dataset_id} into {args.out / split}")
     return 0
