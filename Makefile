@@ -26,7 +26,7 @@ system-deps:
 	fi
 
 demo: venv
-	$(BIN)/cocarry showcase --out $(DEMO_OUT)
+	$(BIN)/cocarry reproduce --out $(DEMO_OUT)
 
 test: venv system-deps
 	$(BIN)/python -m pytest $(PYTEST_ARGS)

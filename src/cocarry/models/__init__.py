@@ -1,0 +1,19 @@
+"""The VRNN motion model: features, the PyTorch module, fast sampling for planning,
+checkpoints and training.
+
+- :mod:`.features`: the 8 per-step features, the table's ego frame, poses from changes.
+- :mod:`.vrnn`: :class:`VRNNConfig` and the :class:`VRNN` module (training and reference
+  sampling).
+- :mod:`.fast`: the numba inference path the planners use.
+- :mod:`.motion`: :class:`MotionModel` (``rollout``) and :class:`IncrementalState`
+  (``observe`` one pose per frame, then ``rollout``).
+- :mod:`.checkpoint`: :func:`load_model` (``None`` = the shipped checkpoint), saving,
+  compatibility checks.
+- :mod:`.windows`, :mod:`.training`: training windows and the training loop (``cocarry train``).
+"""
+
+from .checkpoint import CheckpointError, load_model
+from .motion import Context, IncrementalState, MotionModel
+from .vrnn import VRNN, VRNNConfig
+
+__all__ = ["VRNN", "CheckpointError", "Context", "IncrementalState", "MotionModel", "VRNNConfig", "load_model"]

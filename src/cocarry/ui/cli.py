@@ -15,9 +15,14 @@ from .. import __version__
 
 # Subcommand modules, in the order `cocarry --help` lists them.
 COMMAND_MODULES = (
+    "cocarry.ui.reproduce_command",
     "cocarry.ui.showcase",
     "cocarry.ui.play",
     "cocarry.ui.maps_command",
+    "cocarry.ui.data_command",
+    "cocarry.ui.study_command",
+    "cocarry.ui.train_command",
+    "cocarry.ui.eval_command",
 )
 
 

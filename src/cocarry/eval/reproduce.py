@@ -1,0 +1,221 @@
+"""``cocarry reproduce``: the paper's experiments end to end on the embedded default.
+
+Steps (each timed, each writing JSON under ``OUT``):
+
+1. the default synthetic dataset (built, or resumed, in ``--data``; ``OUT/dataset`` by default),
+2. the motion model: the checkpoint shipped with cocarry, or one trained now (``--train``),
+3. Table I: plans against ground truth (no human in the loop), centralized RRT vs VRNN, on the
+   ``test_holdout`` and ``unseen_map`` splits (:mod:`cocarry.eval.plans`),
+4. Table II: success rate and time to completion with a human partner, Dec-RRT vs VRNN, on the
+   holdout and unseen demonstrations' scenarios, with simulated people (strangers, never in
+   the training pairs) and with data playback of the demonstrators' human-side actions,
+5. Table III: those human-in-the-loop trajectories against the ground-truth demonstrations,
+6. a human-likeness score standing in for the Turing test (:mod:`cocarry.eval.humanlike`),
+7. interaction forces along trajectories and their distribution per planner,
+
+then ``report.md`` with figures and GIFs (:mod:`cocarry.eval.report`) and ``metrics.json``.
+
+Reproducibility: every random choice flows from ``--seed``. The planners run in their
+deterministic modes (``vrnn-offline``; Dec-RRT with validity-check caps instead of wall-clock
+budgets, a cap of about one 30 Hz frame of search per replan), so two runs with the same seed
+give the same numbers on any machine.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+
+from cocarry import __version__
+from cocarry.atomic import atomic_write_text
+from cocarry.data.build import build_dataset
+from cocarry.data.dataset import load_split
+from cocarry.data.episode import load_episode
+
+from .episodes import aggregate, trajectory_comparison
+from .humanlike import human_likeness
+from .runner import run_sweep, tasks_for
+from .scenarios import split_scenarios
+
+SPLITS = {"holdout": "test_holdout", "unseen": "unseen_map"}
+# Deterministic planner settings (see the module docstring).
+PLANNERS = {
+    "Dec-RRT": "rrt?max_checks=2000&initial_max_checks=60000&budget=60&initial_budget=60&replan_every=5",
+    "VRNN": "vrnn-offline?plan_every=3",
+}
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Sizes of the experiment; ``quick`` shrinks everything for tests and smoke runs."""
+
+    seed: int = 0
+    quick: bool = False
+    train: bool = False
+    workers: int = 2
+    episodes_per_cell: int = 10
+    plan_samples: int = 16
+    plan_start_every: int = 60
+    train_epochs: int | None = None
+
+    @classmethod
+    def make(cls, quick: bool = False, **kw: Any) -> "Settings":
+        given = {k: v for k, v in kw.items() if v is not None}
+        if quick:
+            given = {"episodes_per_cell": 2, "plan_samples": 4, "plan_start_every": 150, "train_epochs": 2, **given}
+        return cls(quick=quick, **given)
+
+
+class Timer:
+    """Wall time of each named part, for the report."""
+
+    def __init__(self) -> None:
+        self.parts: dict[str, float] = {}
+
+    @contextmanager
+    def part(self, name: str) -> Iterator[None]:
+        start = time.monotonic()
+        try:
+            yield
+        finally:
+            self.parts[name] = round(time.monotonic() - start, 2)
+
+
+def _model_spec(model: str | None, planners: dict[str, str]) -> dict[str, str]:
+    """Point the VRNN planner at a trained model instead of the shipped one."""
+    if model is None:
+        return dict(planners)
+    return {k: (f"{v}{'&' if '?' in v else '?'}model={model}" if v.startswith("vrnn") else v) for k, v in planners.items()}
+
+
+def _plan_tables(data: Path, model, settings: Settings, timer: Timer) -> tuple[dict, list]:
+    from .plans import RRTPlans, VRNNPlans, evaluate_plans
+
+    tables, panels = {}, []
+    history = model.history_steps * model.frame_skip  # both sources start at the same frames
+    sources = {"Centralized RRT": RRTPlans(history_frames=history), "VRNN": VRNNPlans(model)}
+    for short, split in SPLITS.items():
+        episodes = load_split(data, split)
+        for name, source in sources.items():
+            with timer.part(f"table1/{short}/{name}"):
+                result = evaluate_plans(source, episodes, n_samples=settings.plan_samples, horizon_frames=90,
+                                        start_every=settings.plan_start_every, seed=settings.seed, figure_maps=2)
+            tables[f"{short}/{name}"] = {k: v for k, v in result.summary.items() if k != "per_episode"}
+            panels += result.panels
+    return tables, panels
+
+
+def _hil(data: Path, out: Path, planners: dict[str, str], settings: Settings, timer: Timer) -> dict[str, Any]:
+    """Every Table II cell as one sweep of tasks (cached per episode under OUT/hil)."""
+    cells, tasks = [], []
+    for short, split in SPLITS.items():
+        scenarios, files = split_scenarios(data, split, settings.episodes_per_cell)
+        for planner, spec in planners.items():
+            for human in ("simulated", "playback"):
+                human_spec = "sim-human" if human == "simulated" else f"data:{data}/{split}"
+                cell = tasks_for(scenarios, spec, human_spec, settings.seed, ground_truth=files)
+                base = len(tasks)
+                cell = [type(t)(**{**asdict(t), "index": base + t.index}) for t in cell]
+                cells.append({"maps": short, "planner": planner, "human": human, "tasks": cell})
+                tasks += cell
+    with timer.part("table2/episodes"):
+        results = run_sweep(tasks, out / "hil", workers=settings.workers)
+    by_index = {r["task"]["index"]: r for r in results}
+    for cell in cells:
+        cell["results"] = [by_index[t.index] for t in cell.pop("tasks")]
+    return {"cells": cells}
+
+
+def reproduce(out_dir: str | Path, *, data: str | Path | None = None, model: str | None = None,
+              settings: Settings = Settings(), progress: bool = True) -> dict[str, Any]:
+    """Run everything (module docstring) and write ``report.md`` and ``metrics.json``."""
+    from cocarry.models.checkpoint import load_model
+
+    from .report import write_report
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    data_dir = Path(data) if data is not None else out / "dataset"
+    timer = Timer()
+    with timer.part("dataset"):
+        manifest = build_dataset(data_dir, settings.seed, workers=settings.workers, progress=progress,
+                                 quick=settings.quick)
+    if settings.train:
+        from cocarry.models.training import train
+
+        with timer.part("training"):
+            overrides = {"seed": settings.seed, "epochs": settings.train_epochs}
+            train(data_dir, out / "train", overrides=overrides, resume=(out / "train" / "last.pt").exists(),
+                  progress=progress)
+        model = str(out / "train")
+    motion = load_model(model)
+    planners = _model_spec(model, PLANNERS)
+
+    tables1, panels = _plan_tables(data_dir, motion, settings, timer)
+    hil = _hil(data_dir, out, planners, settings, timer)
+
+    with timer.part("tables2-3"):
+        table2, table3, runs_by_planner = {}, {}, {}
+        truths = {}
+        for cell in hil["cells"]:
+            key = f"{cell['maps']}/{cell['planner']}/{cell['human']}"
+            table2[key] = aggregate(cell["results"])
+            runs = [load_episode(r["episode"]) for r in cell["results"]]
+            gts = [truths.setdefault(r["task"]["ground_truth"], load_episode(r["task"]["ground_truth"]))
+                   for r in cell["results"]]
+            table3[key] = trajectory_comparison(runs, gts)
+            if cell["human"] == "simulated":
+                runs_by_planner.setdefault(cell["planner"], []).extend(runs)
+    with timer.part("human-likeness"):
+        human_human = [e for s in ("val", "test_holdout", "unseen_map") for e in load_split(data_dir, s)]
+        likeness = human_likeness(human_human, runs_by_planner, seed=settings.seed)
+
+    metrics = {
+        "seed": settings.seed,
+        "settings": asdict(settings),
+        "versions": _versions(),
+        "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+                    "cpus": _cpu_count()},
+        "dataset": {"dir": str(data_dir), "counts": manifest.get("counts"), "dyads": manifest.get("dyads", {}).get("overall")},
+        "model": motion.meta.get("checkpoint"),
+        "planners": planners,
+        "table1_plans": tables1,
+        "table2_task": table2,
+        "table3_trajectories": table3,
+        "human_likeness": likeness,
+    }
+    metrics["timings_s"] = timer.parts  # the report's own time is added after it is written
+    with timer.part("report"):
+        write_report(out, metrics, hil["cells"], panels, data_dir)
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2, default=_json_default))
+    return metrics
+
+
+def _cpu_count() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _versions() -> dict[str, str]:
+    import gymnasium
+    import numpy
+    import torch
+
+    return {"cocarry": __version__, "python": platform.python_version(), "numpy": numpy.__version__,
+            "torch": torch.__version__, "gymnasium": gymnasium.__version__}
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON serialisable: {type(value)}")

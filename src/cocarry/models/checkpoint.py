@@ -1,0 +1,152 @@
+"""VRNN checkpoints: plain dicts of primitives and tensors, loaded with ``weights_only=True``.
+
+A model checkpoint (``best.pt``, the shipped ``vrnn_default.pt``) is::
+
+    {"format": "cocarry-vrnn", "format_version": 1,
+     "config": {VRNNConfig fields}, "state_dict": {name: tensor}, "meta": {json-like}}
+
+A training checkpoint (``last.pt``) holds that dict under ``"model"`` plus the optimiser,
+scheduler and RNG states (see :mod:`.training`); :func:`load_model` accepts either, or a run
+directory (its ``best.pt``, else ``last.pt``). A checkpoint that does not fit this code -- an
+unknown format, a config this version cannot build, parameters whose shapes disagree with
+the config -- raises :class:`CheckpointError` naming the file and each mismatch, never a bare
+matrix-shape error at the first forward pass.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from contextlib import ExitStack
+from importlib import resources
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+
+from cocarry.atomic import atomic_write
+
+from . import features as feat
+from .motion import MotionModel
+from .vrnn import VRNN, VRNNConfig
+
+FORMAT = "cocarry-vrnn"
+FORMAT_VERSION = 1
+DEFAULT_NAME = "vrnn_default.pt"
+BEST, LAST = "best.pt", "last.pt"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used; the message names the file and the mismatch."""
+
+
+def default_checkpoint() -> resources.abc.Traversable:
+    """The checkpoint shipped inside the package."""
+    return resources.files("cocarry") / "checkpoints" / DEFAULT_NAME
+
+
+def model_payload(net: VRNN, meta: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    return {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "config": net.config.to_dict(),
+        "state_dict": {k: v.detach().clone() for k, v in net.state_dict().items()},
+        "meta": dict(meta or {}),
+    }
+
+
+def save_torch(path: str | os.PathLike[str], obj: Any) -> Path:
+    """``torch.save`` through :func:`cocarry.atomic.atomic_write` (temp file + rename)."""
+    buf = io.BytesIO()
+    torch.save(obj, buf)
+    return atomic_write(path, lambda fh: fh.write(buf.getvalue()))
+
+
+def save_model(path: str | os.PathLike[str], net: VRNN, meta: Mapping[str, Any] | None = None) -> Path:
+    return save_torch(path, model_payload(net, meta))
+
+
+def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The raw dict of a checkpoint file (CheckpointError naming the file otherwise)."""
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise CheckpointError(f"{path}: no such checkpoint file") from None
+    except Exception as exc:  # unpickling errors come in many types
+        raise CheckpointError(f"{path}: not a loadable checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(obj, dict):
+        raise CheckpointError(f"{path}: not a cocarry checkpoint (holds a {type(obj).__name__})")
+    return obj
+
+
+def _model_part(obj: Mapping[str, Any], where: str) -> Mapping[str, Any]:
+    if "model" in obj and isinstance(obj["model"], Mapping):  # a training checkpoint
+        obj = obj["model"]
+    if obj.get("format") != FORMAT:
+        raise CheckpointError(f"{where}: not a {FORMAT} checkpoint (format {obj.get('format')!r})")
+    version = obj.get("format_version")
+    if version != FORMAT_VERSION:
+        raise CheckpointError(f"{where}: checkpoint format version {version!r}; this cocarry reads {FORMAT_VERSION}")
+    for key in ("config", "state_dict"):
+        if not isinstance(obj.get(key), Mapping):
+            raise CheckpointError(f"{where}: checkpoint has no {key!r} dict")
+    return obj
+
+
+def build_net(obj: Mapping[str, Any], where: str = "checkpoint",
+              expect: Mapping[str, Any] | None = None) -> tuple[VRNN, dict[str, Any]]:
+    """The VRNN and meta of a checkpoint dict, after checking that it fits this code (and
+    the config values in ``expect``, e.g. ``{"frame_skip": 1}``)."""
+    obj = _model_part(obj, where)
+    try:
+        config = VRNNConfig.from_dict(obj["config"], where=f"{where}: config")
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{where}: incompatible config: {exc}") from None
+    problems = []
+    for name, have in (("x_dim", feat.N_FEATURES), ("y_dim", feat.N_TARGETS)):
+        if getattr(config, name) != have:
+            problems.append(f"config {name}={getattr(config, name)} but this cocarry's model uses {have} "
+                            f"({'input features' if name == 'x_dim' else 'predicted values'} per step)")
+    for name, want in (expect or {}).items():
+        if getattr(config, name, None) != want:
+            problems.append(f"config {name}={getattr(config, name, None)!r}, expected {want!r}")
+    net = VRNN(config)
+    if not problems:
+        want_shapes = {k: tuple(v.shape) for k, v in net.state_dict().items()}
+        state = obj["state_dict"]
+        for key in sorted(set(want_shapes) - set(state)):
+            problems.append(f"parameter {key!r} is missing")
+        for key in sorted(set(state) - set(want_shapes)):
+            problems.append(f"unexpected parameter {key!r}")
+        for key in sorted(set(state) & set(want_shapes)):
+            have = tuple(state[key].shape) if isinstance(state[key], torch.Tensor) else None
+            if have != want_shapes[key]:
+                problems.append(f"parameter {key!r} has shape {have}, the config {config.to_dict()} needs {want_shapes[key]}")
+    if problems:
+        raise CheckpointError(f"{where}: incompatible checkpoint: " + "; ".join(problems))
+    net.load_state_dict(obj["state_dict"])
+    return net.eval(), dict(obj.get("meta") or {})
+
+
+def resolve(path: str | os.PathLike[str]) -> Path:
+    """A checkpoint file, or a run directory's best.pt (else last.pt)."""
+    p = Path(path)
+    if p.is_dir():
+        for name in (BEST, LAST):
+            if (p / name).is_file():
+                return p / name
+        raise CheckpointError(f"{p}: run directory has no {BEST} or {LAST}")
+    return p
+
+
+def load_model(path: str | os.PathLike[str] | None = None, *, threads: int | None = None,
+               expect: Mapping[str, Any] | None = None) -> MotionModel:
+    """The motion model in ``path`` (file or run directory); None loads the checkpoint shipped
+    with cocarry. ``expect``: config values the caller relies on (mismatch -> error)."""
+    with ExitStack() as stack:
+        file = stack.enter_context(resources.as_file(default_checkpoint())) if path is None else resolve(path)
+        if path is None and not Path(file).is_file():
+            raise CheckpointError(f"{file}: the default checkpoint is missing from this installation")
+        net, meta = build_net(read_checkpoint(file), str(file), expect)
+    meta.setdefault("checkpoint", str(file))
+    return MotionModel(net, meta, threads)

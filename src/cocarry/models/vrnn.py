@@ -1,0 +1,261 @@
+"""The VRNN motion model (Chung et al. 2015, as used by the paper) in PyTorch.
+
+One step tau, with h the top GRU layer's state after step tau - 1 and x_tau the step's eight
+features (:mod:`.features`), standardised:
+
+- feature extractors phi_x(x_tau), phi_z(z_tau): 2-layer MLPs of ``embed_hidden`` (64);
+- prior p(z_tau | h) and posterior q(z_tau | phi_x, h): a 2-layer MLP (prior: 64 units,
+  encoder: ``coder_hidden`` = 128) followed by the mean and log-variance heads (size 6 each,
+  stored as one linear layer of 12 outputs);
+- decoder p(dx_tau | phi_z, h): 2-layer MLP of 128, then a linear layer to the 4 standardised
+  values that give the change [dx, dy, d cos, d sin] of step tau -- the change that follows
+  the history h holds. With ``residual`` (the default) they are the change *of the change*,
+  dx_tau - dx_{tau-1}: a skip connection in output space, so an untrained decoder already
+  extrapolates at constant velocity and the network learns what the history does not
+  predict. Without it (the paper's literal form) the network must first learn to carry dx
+  through the GRU to ~1/20 of its spread; on the default dataset, after 4-10 minutes of
+  training such models' futures were 19-37 px (mean over 3 s) from the truth against 10 px
+  for a constant-velocity guess, while the residual form reached 8-9 px within 2 minutes;
+- recurrence: a stack of GRU cells (2 x 64) fed [phi_x, phi_z]; the state starts at zeros.
+
+Training is teacher-forced over whole windows (the per-step ELBO: weighted squared error of
+the standardised target plus beta times KL(q || p), see :mod:`.training`; in residual form
+the first step of a window, whose previous change is not in the window, only provides
+context). Prediction encodes the observed history with the posterior (its mean, so the
+context is deterministic) and then rolls out from the prior, decoding a change, integrating
+the pose and recomputing that pose's ego features each step.
+
+The module also holds the feature and target standardisation (buffers fitted on the training
+split), so a checkpoint's ``state_dict`` carries them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+from torch import nn
+
+from . import features as feat
+
+
+@dataclass(frozen=True)
+class VRNNConfig:
+    """Architecture and window geometry. ``history`` (H) and ``length`` (T) count model
+    steps, each ``frame_skip`` simulator frames long (at skip 3, H = 30 is 3 s of history)."""
+
+    x_dim: int = feat.N_FEATURES
+    y_dim: int = feat.N_TARGETS
+    z_dim: int = 6
+    embed_hidden: int = 64
+    coder_hidden: int = 128
+    rnn_hidden: int = 64
+    rnn_layers: int = 2
+    history: int = 30
+    length: int = 120
+    frame_skip: int = 1
+    residual: bool = True
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "residual":
+                if not isinstance(value, bool):
+                    raise ValueError(f"model config 'residual' must be true or false, got {value!r}")
+            elif isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"model config {f.name!r} must be a positive integer, got {value!r}")
+        if self.history >= self.length:
+            raise ValueError(f"model config: history ({self.history}) must be shorter than length ({self.length})")
+
+    def to_dict(self) -> dict[str, int | bool]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], where: str = "model config") -> "VRNNConfig":
+        known = {f.name for f in fields(cls)}
+        unknown, missing = sorted(set(data) - known), sorted(known - set(data))
+        if unknown:
+            raise ValueError(f"{where}: unknown field(s) {unknown}; known: {sorted(known)}")
+        if missing:
+            raise ValueError(f"{where}: missing field(s) {missing}")
+        return cls(**dict(data))
+
+
+def _mlp(n_in: int, n_hidden: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(n_in, n_hidden), nn.ReLU(), nn.Linear(n_hidden, n_hidden), nn.ReLU())
+
+
+def gaussian_kl(mu_q: torch.Tensor, lv_q: torch.Tensor, mu_p: torch.Tensor, lv_p: torch.Tensor) -> torch.Tensor:
+    """KL(N(mu_q, e^lv_q) || N(mu_p, e^lv_p)) of diagonal Gaussians, summed over the last axis."""
+    return 0.5 * (lv_p - lv_q + (lv_q.exp() + (mu_q - mu_p) ** 2) / lv_p.exp() - 1.0).sum(-1)
+
+
+class VRNN(nn.Module):
+    def __init__(self, config: VRNNConfig = VRNNConfig()) -> None:
+        super().__init__()
+        self.config = config
+        e, c, r, z = config.embed_hidden, config.coder_hidden, config.rnn_hidden, config.z_dim
+        self.phi_x = _mlp(config.x_dim, e)
+        self.phi_z = _mlp(z, e)
+        self.enc = _mlp(e + r, c)
+        self.enc_head = nn.Linear(c, 2 * z)
+        self.prior = _mlp(r, e)
+        self.prior_head = nn.Linear(e, 2 * z)
+        self.dec = _mlp(e + r, c)
+        self.dec_out = nn.Linear(c, config.y_dim)
+        self.rnn = nn.ModuleList(nn.GRUCell(2 * e if i == 0 else r, r) for i in range(config.rnn_layers))
+        self.register_buffer("x_mean", torch.zeros(config.x_dim))
+        self.register_buffer("x_std", torch.ones(config.x_dim))
+        self.register_buffer("y_mean", torch.zeros(config.y_dim))
+        self.register_buffer("y_std", torch.ones(config.y_dim))
+
+    # -- standardisation -------------------------------------------------------------------
+
+    def set_normalization(self, **stats: np.ndarray) -> None:
+        """Set buffers ``x_mean``, ``x_std``, ``y_mean``, ``y_std`` (see
+        :func:`.windows.fit_normalization`)."""
+        for name, value in stats.items():
+            getattr(self, name).copy_(torch.as_tensor(np.asarray(value), dtype=torch.float32))
+
+    # -- building blocks -------------------------------------------------------------------
+
+    def targets(self, x: torch.Tensor) -> torch.Tensor:
+        """The decoder's raw targets for features x (B, T, 8): each step's change, minus the
+        previous step's change in residual form (0 before the first step)."""
+        change = x[..., : self.config.y_dim]
+        if not self.config.residual:
+            return change
+        return change - torch.cat([torch.zeros_like(change[:, :1]), change[:, :-1]], dim=1)
+
+    def zero_state(self, batch: int) -> list[torch.Tensor]:
+        return [torch.zeros(batch, self.config.rnn_hidden) for _ in self.rnn]
+
+    def recur(self, h: list[torch.Tensor], px: torch.Tensor, pz: torch.Tensor) -> list[torch.Tensor]:
+        inp = torch.cat([px, pz], dim=-1)
+        out = []
+        for cell, h_l in zip(self.rnn, h):
+            inp = cell(inp, h_l)
+            out.append(inp)
+        return out
+
+    def posterior(self, px: torch.Tensor, h_top: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.enc_head(self.enc(torch.cat([px, h_top], dim=-1))).chunk(2, dim=-1)
+
+    def prior_dist(self, h_top: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.prior_head(self.prior(h_top)).chunk(2, dim=-1)
+
+    def decode(self, pz: torch.Tensor, h_top: torch.Tensor) -> torch.Tensor:
+        """Standardised change of the step."""
+        return self.dec_out(self.dec(torch.cat([pz, h_top], dim=-1)))
+
+    # -- training --------------------------------------------------------------------------
+
+    def elbo_terms(
+        self, x: torch.Tensor, mask: torch.Tensor, noise: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-step reconstruction error and KL, (B, T) each, zero where ``mask`` is 0.
+
+        ``x``: raw features (B, T, 8) (the targets come from its first four columns, see
+        :meth:`targets`), ``noise``: standard normal (B, T, z) for the reparameterised
+        posterior samples."""
+        e = self.config.embed_hidden
+        xn = (x - self.x_mean) / self.x_std
+        yn = (self.targets(x) - self.y_mean) / self.y_std
+        px = self.phi_x(xn)
+        # the parts of the encoder's and the first GRU layer's input products that depend on
+        # x only are computed for the whole window at once, outside the recurrence
+        enc_w, cell = self.enc[0].weight, self.rnn[0]
+        enc_x = nn.functional.linear(px, enc_w[:, :e], self.enc[0].bias)
+        gru_x = nn.functional.linear(px, cell.weight_ih[:, :e], cell.bias_ih)
+        h = self.zero_state(x.shape[0])
+        tops, pzs, mus, lvs = [], [], [], []
+        # unbind, not x[:, t]: each slice's backward would fill a whole-window gradient
+        for enc_t, gru_t, eps_t in zip(enc_x.unbind(1), gru_x.unbind(1), noise.unbind(1)):
+            e1 = torch.relu(enc_t + h[-1] @ enc_w[:, e:].T)
+            mu, lv = self.enc_head(self.enc[3](self.enc[2](e1))).chunk(2, dim=-1)
+            pz = self.phi_z(mu + (0.5 * lv).exp() * eps_t)
+            tops.append(h[-1])
+            pzs.append(pz)
+            mus.append(mu)
+            lvs.append(lv)
+            h = self._recur_split(h, gru_t + pz @ cell.weight_ih[:, e:].T)
+        # prior and decoder depend on no later step: run them on the whole window at once
+        h_prev, pz_all = torch.stack(tops, 1), torch.stack(pzs, 1)
+        mu_p, lv_p = self.prior_dist(h_prev)
+        recon = ((self.decode(pz_all, h_prev) - yn) ** 2).sum(-1)
+        kl = gaussian_kl(torch.stack(mus, 1), torch.stack(lvs, 1), mu_p, lv_p)
+        recon_mask = mask.clone()
+        if self.config.residual:
+            recon_mask[:, 0] = 0.0
+        return recon * recon_mask, kl * mask
+
+    def _recur_split(self, h: list[torch.Tensor], gates_in: torch.Tensor) -> list[torch.Tensor]:
+        """:meth:`recur` given the first layer's input-gate pre-activations (with bias)."""
+        cell, h0 = self.rnn[0], h[0]
+        gh = nn.functional.linear(h0, cell.weight_hh, cell.bias_hh)
+        r = self.config.rnn_hidden
+        rz = torch.sigmoid(gates_in[:, : 2 * r] + gh[:, : 2 * r])
+        reset, update = rz[:, :r], rz[:, r:]
+        new = torch.tanh(gates_in[:, 2 * r:] + reset * gh[:, 2 * r:])
+        inp = (1.0 - update) * new + update * h0
+        out = [inp]
+        for cell, h_l in zip(self.rnn[1:], h[1:]):
+            inp = cell(inp, h_l)
+            out.append(inp)
+        return out
+
+    # -- prediction (reference implementation; see fast.py for the planner's path) ----------
+
+    @torch.no_grad()
+    def encode(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """GRU state after the observed steps x (B, L, 8 raw), using posterior means."""
+        px = self.phi_x((x - self.x_mean) / self.x_std)
+        h = self.zero_state(x.shape[0])
+        for t in range(x.shape[1]):
+            mu, _ = self.posterior(px[:, t], h[-1])
+            h = self.recur(h, px[:, t], self.phi_z(mu))
+        return h
+
+    @torch.no_grad()
+    def rollout(
+        self,
+        h: list[torch.Tensor],
+        state: torch.Tensor,
+        goal: torch.Tensor,
+        obstacles: torch.Tensor,
+        noise: torch.Tensor,
+    ) -> torch.Tensor:
+        """Sample futures from the prior: ``h`` the encoded state (per layer, (B, r)),
+        ``state`` (B, 8) the last pose as [x, y, cos, sin] and the last observed change,
+        ``goal`` (2,), ``obstacles`` (K, 2), ``noise`` (B, N, z) standard normal. Returns
+        poses (B, N, 3)."""
+        xy, cs, change = state[:, 0:2].clone(), state[:, 2:4].clone(), state[:, 4:8].clone()
+        out = []
+        for t in range(noise.shape[1]):
+            mu, lv = self.prior_dist(h[-1])
+            pz = self.phi_z(mu + (0.5 * lv).exp() * noise[:, t])
+            step = self.decode(pz, h[-1]) * self.y_std + self.y_mean
+            change = change + step if self.config.residual else step
+            xy = xy + change[:, 0:2]
+            cs = cs + change[:, 2:4]
+            out.append(torch.cat([xy, torch.atan2(cs[:, 1:2], cs[:, 0:1]).remainder(feat.TWO_PI)], -1))
+            x_t = torch.cat([change, self.ego_vectors(xy, cs, goal, obstacles)], -1)
+            h = self.recur(h, self.phi_x((x_t - self.x_mean) / self.x_std), pz)
+        return torch.stack(out, 1)
+
+    @staticmethod
+    def ego_vectors(xy: torch.Tensor, cs: torch.Tensor, goal: torch.Tensor, obstacles: torch.Tensor) -> torch.Tensor:
+        """Torch twin of :func:`features.ego_vectors` for poses given as (x, y) and an
+        unnormalised (cos, sin)."""
+        cs = cs / cs.norm(dim=-1, keepdim=True)
+        c, s = cs[:, 0], cs[:, 1]
+        if len(obstacles):
+            nearest = obstacles[((xy[:, None, :] - obstacles) ** 2).sum(-1).argmin(-1)]
+        else:
+            nearest = xy
+        vecs = []
+        for d in (goal - xy, nearest - xy):
+            vecs += [d[:, 0] * c - d[:, 1] * s, d[:, 0] * s + d[:, 1] * c]
+        return torch.stack(vecs, -1) / feat.EGO_SCALE

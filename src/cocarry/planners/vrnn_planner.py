@@ -1,0 +1,222 @@
+"""The paper's robot: a receding-horizon planner that samples team futures from the VRNN.
+
+Every ``plan_every`` frames the planner
+
+1. keeps the last H model steps of table motion encoded (:class:`~cocarry.models.motion.
+   IncrementalState`, one recurrent step per frame, never re-encoded from scratch),
+2. samples ``n_candidates`` futures of ``horizon_s`` seconds in one batched rollout,
+3. scores all of them in one vectorised pass: the environment's shaped reward summed along
+   each future, minus ``collision_penalty`` for every step from the first one at which the
+   table would touch an obstacle or a wall, plus ``goal_bonus`` for every step from the first
+   one at which it would touch the goal (steps after either end of the episode do not earn
+   reward),
+4. takes the best and tracks it: the waypoint ``lookahead_s`` ahead on the chosen future goes
+   through the proportional controller to a team wrench, and the robot's share is the
+   grasp-matrix allocation after subtracting the partner's force, sensed or estimated
+   (:mod:`cocarry.planners.control`).
+
+Real time. With ``realtime=True`` (the ``vrnn`` partner) ``act`` never starts a planning cycle
+that its measured cost says would end past ``budget_s`` (one 30 Hz frame by default) after
+``act`` was entered: it keeps tracking the previous plan and counts the cycle as skipped. With
+``realtime=False`` (``vrnn-offline``) it always plans, so the result depends only on the seed:
+the mode for reproducible evaluation sweeps. Either way a cycle that took longer than the budget
+is flagged ``late`` in :attr:`diagnostics`.
+
+The planner is a partner (:mod:`cocarry.partners.protocol`) in either slot: in the human slot it
+pushes the circle end. ``allocation="team"`` makes it allocate the wrench to both ends
+(co-planning) and apply its own share, the counterpart of ``rrt-central``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from cocarry.models.checkpoint import load_model
+from cocarry.models.motion import MotionModel
+from cocarry.sim import geometry
+from cocarry.sim.scenario import Scenario
+
+from .control import EndController, TeamController
+from .rrt import TRACKING_KP
+
+FRAME = 1.0 / 30.0
+_MODELS: dict[str | None, MotionModel] = {}
+
+
+def shared_model(path: str | None = None) -> MotionModel:
+    """Load a checkpoint once per process (planners in one sweep share the weights)."""
+    if path not in _MODELS:
+        _MODELS[path] = load_model(path)
+    return _MODELS[path]
+
+
+@dataclass
+class PlannerConfig:
+    """Settings of :class:`VRNNPlanner` (defaults: the paper's 64 candidates over 3 s)."""
+
+    n_candidates: int = 64
+    horizon_s: float = 3.0
+    lookahead_s: float = 0.4
+    plan_every: int = 1
+    collision_penalty: float = 5.0
+    goal_bonus: float = 5.0
+    budget_s: float = FRAME
+    realtime: bool = True
+    allocation: str = "end"  # "end": own end only; "team": co-planning share
+    partner_force: str = "estimate"
+    kp: Any = TRACKING_KP
+    model: str | None = None  # checkpoint file or run directory; None = shipped default
+
+    def __post_init__(self) -> None:
+        if self.n_candidates < 1 or self.plan_every < 1:
+            raise ValueError(f"n_candidates and plan_every must be >= 1, got {self.n_candidates}, {self.plan_every}")
+        if not (self.horizon_s > 0 and self.lookahead_s >= 0 and self.budget_s > 0):
+            raise ValueError("horizon_s and budget_s must be > 0 and lookahead_s >= 0")
+        if self.allocation not in ("end", "team"):
+            raise ValueError(f"allocation must be 'end' or 'team', got {self.allocation!r}")
+
+
+def score_candidates(
+    futures: np.ndarray, scenario: Scenario | geometry.PackedScenes, collision_penalty: float, goal_bonus: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Scores (N,) of N futures (N, T, 3) and each future's outcome code at its end of
+    episode (NONE if it neither collides nor reaches the goal)."""
+    n, t = futures.shape[:2]
+    flat = futures.reshape(n * t, -1)
+    reward = geometry.shaped_reward(flat, scenario).reshape(n, t)
+    code = geometry.classify(flat, scenario).reshape(n, t)
+    ended = code != geometry.NONE
+    first = np.where(ended.any(axis=1), ended.argmax(axis=1), t)
+    steps = np.arange(t)
+    alive = steps[None, :] <= first[:, None]  # the step that ends the episode still counts
+    end_code = np.where(first < t, code[np.arange(n), np.minimum(first, t - 1)], geometry.NONE)
+    remaining = t - first
+    score = (reward * alive).sum(axis=1)
+    score += np.where(end_code == geometry.SUCCESS, goal_bonus * remaining, 0.0)
+    score -= np.where((end_code == geometry.OBSTACLE) | (end_code == geometry.WALL), collision_penalty * remaining, 0.0)
+    return score, end_code
+
+
+@dataclass
+class Diagnostics:
+    """What the last planning cycle did (for overlays, logs and benchmarks)."""
+
+    cycles: int = 0
+    skipped: int = 0
+    late: int = 0
+    plan_ms: float = 0.0
+    candidates: np.ndarray | None = None
+    scores: np.ndarray | None = None
+    chosen: int = -1
+    plan: np.ndarray | None = None
+    history_ms: list[float] = field(default_factory=list)
+
+
+class VRNNPlanner:
+    """Receding-horizon VRNN planner as a partner (see the module docstring)."""
+
+    name = "vrnn"
+
+    def __init__(self, role: str, rng: np.random.Generator, config: PlannerConfig | None = None,
+                 model: MotionModel | None = None) -> None:
+        if role not in ("robot", "human"):
+            raise ValueError(f"role must be 'robot' or 'human', got {role!r}")
+        self.role, self.rng = role, rng
+        self.config = config or PlannerConfig()
+        self.model = model or shared_model(self.config.model)
+        c = self.config
+        if c.allocation == "team":
+            self.controller: EndController | TeamController = TeamController(c.kp)
+            self.wants_partner_force = False
+        else:
+            self.controller = EndController(role, c.kp, c.partner_force)
+            self.wants_partner_force = self.controller.wants_partner_force
+        k = self.model.frame_skip
+        self.horizon = max(1, round(c.horizon_s / (FRAME * k)))
+        self.lookahead_frames = max(1, round(c.lookahead_s / FRAME))
+        self.diagnostics = Diagnostics()
+        self._scenario: Scenario | None = None
+
+    # -- protocol -----------------------------------------------------------------------
+
+    def reset(self, scenario: dict) -> None:
+        self._scenario = scenario if isinstance(scenario, Scenario) else Scenario.from_dict(scenario)
+        self._packed = geometry.as_packed(self._scenario)
+        self._state = self.model.incremental(self._scenario)
+        self._plan: np.ndarray | None = None
+        self._plan_frame = 0
+        self._cycle_cost = 0.0
+        self.diagnostics = Diagnostics()
+        if hasattr(self.controller, "reset"):
+            self.controller.reset()
+
+    def act(self, obs: dict) -> np.ndarray:
+        entered = time.perf_counter()
+        if self._scenario is None:
+            raise RuntimeError("VRNNPlanner.act called before reset(scenario)")
+        frame = int(obs["step"])
+        pose = np.asarray(obs["table_pose"], dtype=np.float64)
+        self._state.observe(pose)
+        if self._plan is None or frame - self._plan_frame >= self.config.plan_every:
+            if self._plan is None or self._fits_budget(entered):
+                self._plan_cycle(frame)
+            else:
+                self.diagnostics.skipped += 1
+        action = self.controller.act(obs, self._waypoint(frame))
+        if self.config.allocation == "team":  # co-planning: apply this end's share
+            action = action[:2] if self.role == "robot" else action[2:]
+        return action
+
+    def _fits_budget(self, entered: float) -> bool:
+        """Whether a cycle of the usual cost would still end within the budget."""
+        if not self.config.realtime:
+            return True
+        return self._cycle_cost < self.config.budget_s - (time.perf_counter() - entered)
+
+    # -- planning -----------------------------------------------------------------------
+
+    def _plan_cycle(self, frame: int) -> None:
+        start = time.perf_counter()
+        c = self.config
+        futures = self._state.rollout(c.n_candidates, self.horizon, rng=self.rng)
+        scores, _ = score_candidates(futures, self._packed, c.collision_penalty, c.goal_bonus)
+        best = int(np.argmax(scores))
+        self._plan, self._plan_frame = futures[best], frame
+        took = time.perf_counter() - start
+        self._cycle_cost = took if self.diagnostics.cycles == 0 else 0.8 * self._cycle_cost + 0.2 * took
+        d = self.diagnostics
+        d.cycles += 1
+        d.late += took > c.budget_s
+        d.plan_ms = took * 1e3
+        d.history_ms.append(d.plan_ms)
+        d.candidates, d.scores, d.chosen, d.plan = futures, scores, best, self._plan
+
+    def _waypoint(self, frame: int) -> np.ndarray:
+        """The chosen future's pose ``lookahead`` frames after ``frame``."""
+        k = self.model.frame_skip
+        ahead = frame + self.lookahead_frames - self._plan_frame  # frames after the plan's start
+        j = min(max(math.ceil(ahead / k) - 1, 0), len(self._plan) - 1)
+        return self._plan[j]
+
+    @property
+    def last_plan(self) -> np.ndarray | None:
+        """The plan being tracked (T, 3), recorded per step by the episode runner."""
+        return self._plan
+
+
+def _factory(realtime: bool):
+    def factory(role: str, rng: np.random.Generator, **options: Any) -> VRNNPlanner:
+        return VRNNPlanner(role, rng, PlannerConfig(**{"realtime": realtime, **options}))
+
+    return factory
+
+
+vrnn = _factory(realtime=True)
+vrnn.__doc__ = "Factory for the built-in partner ``vrnn`` (real-time guard on)."
+vrnn_offline = _factory(realtime=False)
+vrnn_offline.__doc__ = "Factory for ``vrnn-offline``: plans every cycle whatever it costs (reproducible)."

@@ -1,0 +1,89 @@
+"""``cocarry eval``: evaluations. ``cocarry eval plans`` compares sampled plans with held-out
+demonstrations (the paper's Table I): L2, Frechet distance (overall and per x, y, theta) and
+variance, plus a figure of sampled futures on a few maps.
+
+Examples::
+
+    cocarry eval plans --data /tmp/cocarry_default --split unseen_map --json results/plans_unseen.json
+    cocarry eval plans --data DIR --split test_holdout --model runs/vrnn --samples 32
+
+Each evaluation is a sub-subcommand registered by a function in ``EVAL_COMMANDS``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from .eval_hil_command import add_hil
+
+
+def _register_plans(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("plans", help="sampled plans vs held-out demonstrations (Table I)",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", type=Path, required=True, help="dataset directory")
+    p.add_argument("--split", choices=("test_holdout", "unseen_map"), required=True)
+    p.add_argument("--model", help="run directory or checkpoint (default: the shipped model)")
+    p.add_argument("--json", type=Path, required=True, help="where to write the results")
+    p.add_argument("--figure", type=Path, help="figure path (default: next to --json, .png)")
+    p.add_argument("--samples", type=int, default=16, help="futures per start time (default 16)")
+    p.add_argument("--horizon", type=int, default=90, help="frames predicted (default 90 = 3 s)")
+    p.add_argument("--every", type=int, default=30, help="frames between start times (default 30)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--maps", type=int, default=4, help="maps in the figure per source (default 4)")
+    p.add_argument("--sources", type=lambda v: v.split(","), default=["vrnn", "rrt"],
+                   help="comma-separated plan sources: vrnn, rrt (default: both)")
+    p.set_defaults(func=_run_plans, command="eval plans")
+
+
+EVAL_COMMANDS = (_register_plans, add_hil)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="evaluate planners against demonstrations", description=__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    evals = p.add_subparsers(title="evaluations", metavar="EVALUATION")
+    for add in EVAL_COMMANDS:
+        add(evals)
+    p.set_defaults(func=lambda args: p.print_help() or 2, command="eval")
+
+
+def _run_plans(args: argparse.Namespace) -> int:
+    from cocarry.atomic import atomic_write_text
+    from cocarry.data.dataset import episode_files, load_split
+    from cocarry.eval.figures import futures_figure, save_figure
+    from cocarry.eval.plans import RRTPlans, VRNNPlans, evaluate_plans
+    from cocarry.models.checkpoint import load_model
+
+    episodes = load_split(args.data, args.split)
+    if not episodes:
+        raise ValueError(f"{args.data}: split {args.split!r} has no episodes")
+    unknown = sorted(set(args.sources) - {"vrnn", "rrt"})
+    if unknown:
+        raise ValueError(f"--sources: unknown plan source(s) {unknown}; choose from vrnn, rrt")
+    model = load_model(args.model) if "vrnn" in args.sources else None
+    history = 30 if model is None else model.history_steps * model.frame_skip  # same start times
+    makers = {"vrnn": lambda: VRNNPlans(model), "rrt": lambda: RRTPlans(history_frames=history)}
+    names = [p.name for p in episode_files(args.data, args.split)]
+    figure = args.figure or args.json.with_suffix(".png")
+    results, panels = {}, []
+    for source in args.sources:
+        result = evaluate_plans(makers[source](), episodes, n_samples=args.samples, horizon_frames=args.horizon,
+                                start_every=args.every, seed=args.seed, figure_maps=args.maps, names=names)
+        results[source] = result.summary
+        panels += result.panels
+    summary = {"data": str(args.data), "split": args.split,
+               "model": None if model is None else model.meta.get("checkpoint"),
+               "sources": results, "figure": str(figure)}
+    atomic_write_text(args.json, json.dumps(summary, indent=2) + "\n")
+    if panels:
+        figure.parent.mkdir(parents=True, exist_ok=True)
+        save_figure(futures_figure(panels), str(figure))
+    print(f"{args.split}: {'source':<12} {'L2':>8} {'FD 1e3':>9} {'var x':>8} {'var y':>8} {'var th':>7}")
+    for name, s in results.items():
+        v = s["variance"]
+        print(f"{'':<{len(args.split) + 1}} {s['source']:<12} {s['l2']:8.1f} {s['fd_1e3']:9.2f} {v['x']:8.1f} "
+              f"{v['y']:8.1f} {v['theta']:7.3f}")
+    print(f"-> {args.json}")
+    return 0

@@ -1,0 +1,64 @@
+"""``cocarry train``: train the VRNN motion model on a dataset directory.
+
+Examples::
+
+    cocarry train --data /tmp/cocarry_default --out runs/vrnn
+    cocarry train --data DIR --out runs/vrnn --config my.yaml --epochs 50 --seed 1
+    cocarry train --data DIR --out runs/vrnn --resume        # continue a killed run exactly
+    cocarry train --print-config > my.yaml                   # the documented defaults
+
+The run directory gets ``config.yaml``, ``last.pt`` (every epoch), ``best.pt`` (best
+validation loss), ``history.json`` and TensorBoard logs under ``tb/`` (``tensorboard
+--logdir RUN/tb``). Load the result with ``cocarry.models.load_model(RUN)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train the VRNN motion model", description=__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", type=Path, help="dataset directory (train/ and val/ splits)")
+    p.add_argument("--out", type=Path, help="run directory")
+    p.add_argument("--config", type=Path, help="YAML configuration (missing keys keep their defaults)")
+    p.add_argument("--epochs", type=int, help="override the maximum number of epochs")
+    p.add_argument("--seed", type=int, help="override the seed")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1: on 2 cores these small ops lose more to thread "
+                        "hand-offs than they gain)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the final summary as JSON")
+    p.add_argument("--print-config", action="store_true", help="print the default configuration and exit")
+    p.set_defaults(func=run, command="train")
+
+
+def run(args: argparse.Namespace) -> int:
+    from cocarry.models.training import config_yaml, load_config, train
+
+    if args.print_config:
+        sys.stdout.write(config_yaml())
+        return 0
+    if args.data is None or args.out is None:
+        raise ValueError("--data and --out are required")
+    import torch
+
+    if args.threads < 1:
+        raise ValueError(f"--threads must be >= 1, got {args.threads}")
+    torch.set_num_threads(args.threads)
+    config = load_config(args.config) if args.config else None
+    overrides = {"epochs": args.epochs, "seed": args.seed}
+    summary = train(args.data, args.out, config, overrides=overrides, resume=args.resume, progress=not args.quiet and sys.stderr.isatty(),
+                    log=lambda line: print(line, flush=True))
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        best = summary["best"]
+        print(f"done: {summary['epochs']} epochs ({summary['stop_reason']}), best val loss "
+              f"{best['val_loss']:.4f} at epoch {best['epoch']}, {summary['wall_s']:.0f} s -> {summary['run_dir']}")
+    return 0

@@ -1,0 +1,33 @@
+"""`cocarry reproduce --quick` end to end: every table of the report is filled."""
+
+import json
+
+import pytest
+
+from cocarry.ui.cli import main
+
+
+@pytest.mark.slow
+def test_quick_reproduce_writes_a_complete_report(tmp_path, capsys):
+    out = tmp_path / "repro"
+    assert main(["reproduce", "--out", str(out), "--quick", "--workers", "2"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["table1_plans"]) == {"holdout/Centralized RRT", "holdout/VRNN", "unseen/Centralized RRT", "unseen/VRNN"}
+    for cell in metrics["table1_plans"].values():
+        assert cell["l2"] > 0 and cell["fd_1e3"] >= 0 and set(cell["variance"]) == {"x", "y", "theta"}
+    cells = metrics["table2_task"]
+    assert len(cells) == 8  # 2 map sets x 2 planners x 2 kinds of human partner
+    for cell in cells.values():
+        assert cell["episodes"] == 2 and 0 <= cell["success_rate"] <= 1
+    assert set(metrics["table3_trajectories"]) == set(cells)
+    assert set(metrics["human_likeness"]) == {"VRNN", "Dec-RRT"}
+    for s in metrics["human_likeness"].values():
+        assert 0 <= s["auc"] <= 1
+    report = (out / "report.md").read_text()
+    for heading in ("Table I", "Table II", "Table III", "Human-likeness", "Interaction forces", "Time taken"):
+        assert heading in report
+    assert "n/a (" not in report.split("## Table I")[1].split("## Table II")[0]
+    for fig in ("plans_vs_ground_truth.png", "trajectories.png", "interaction_forces.png", "success_time.png"):
+        assert (out / "figures" / fig).stat().st_size > 1000
+    assert len(list((out / "figures").glob("episode_*.gif"))) == 2
+    assert metrics["seed"] == 0 and metrics["versions"]["cocarry"]

@@ -1,0 +1,211 @@
+"""Training: windows, configuration, the loss going down, determinism, exact resumption
+after a kill, and the train / eval command lines."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from _motion_helpers import carry_episode, write_dataset
+from cocarry.models import features as feat
+from cocarry.models.checkpoint import load_model, read_checkpoint
+from cocarry.models.training import TrainConfig, beta_at, config_yaml, load_config, train
+from cocarry.models.vrnn import VRNN, VRNNConfig
+from cocarry.models.windows import cut_windows, fit_normalization, window_starts
+from cocarry.ui.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = {
+    "model": {"embed_hidden": 16, "coder_hidden": 32, "rnn_hidden": 16, "history": 5, "length": 20},
+    "stride": 15, "min_steps": 6, "batch_size": 16, "epochs": 4, "val_windows": 6, "val_samples": 4,
+    "figure_every": 2, "log_every": 2,
+}
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    return write_dataset(tmp_path_factory.mktemp("data"), n_train=6, n_val=2, n_steps=90)
+
+
+def tiny_config(**changes) -> TrainConfig:
+    return TrainConfig.from_dict({**TINY, **changes})
+
+
+# ----------------------------------------------------------------------------- windows
+
+
+def test_window_starts_cover_the_episode_end():
+    # 101 poses, windows of 30 frames every 25: 0, 25, 50 and one aligned with the end (70)
+    assert window_starts(101, 30, 25) == [0, 25, 50, 70]
+    assert window_starts(101, 30, 35) == [0, 35, 70]
+    assert window_starts(20, 30, 5) == []
+
+
+def test_cut_windows_pads_short_episodes_and_drops_tiny_ones():
+    long_ep, short_ep, tiny_ep = carry_episode(0, 60), carry_episode(1, 12), carry_episode(2, 3)
+    w = cut_windows([long_ep, short_ep, tiny_ep], length=20, stride=25, min_steps=5)
+    assert w.x.shape == (4, 20, 8) and w.dropped == 1 and w.padded == 1
+    assert w.episode.tolist() == [0, 0, 0, 1] and w.start.tolist() == [0, 25, 40, 0]
+    assert w.mask[:3].all() and w.mask[3].sum() == 12 and (w.x[3, 12:] == 0).all()
+    assert w.x[1] == pytest.approx(feat.step_features(long_ep.poses[25:46], long_ep.scenario).astype(np.float32))
+
+
+def test_cut_windows_with_frame_skip_uses_every_kth_pose():
+    ep = carry_episode(0, 60)
+    w = cut_windows([ep], length=10, frame_skip=3, stride=4)
+    assert w.start.tolist() == [0, 4, 8, 12, 16, 20, 24, 28, 30]  # 30 = aligned with the end
+    assert w.x[1] == pytest.approx(feat.step_features(ep.poses[4:35:3], ep.scenario).astype(np.float32))
+
+
+def test_normalization_of_residual_and_absolute_targets():
+    w = cut_windows([carry_episode(i, 80) for i in range(3)], length=20, stride=10)
+    res, absolute = fit_normalization(w, residual=True), fit_normalization(w, residual=False)
+    assert res["x_std"].shape == (8,) and (res["x_std"] > 0).all()
+    assert absolute["y_std"] == pytest.approx(res["x_std"][:4])  # the changes themselves
+    changes = w.x[..., :4].astype(np.float64)
+    assert res["y_std"] == pytest.approx(np.diff(changes, axis=1).reshape(-1, 4).std(0), rel=1e-6)
+    assert (res["y_std"] < 0.2 * absolute["y_std"]).all()  # smooth motion: changes change little
+
+
+# ----------------------------------------------------------------------------- configuration
+
+
+def test_config_yaml_documents_and_round_trips_the_defaults(tmp_path):
+    text = config_yaml()
+    assert "lr: 0.0008  # Adam learning rate" in text and "  z_dim: 6  #" in text
+    (tmp_path / "c.yaml").write_text(text)
+    assert load_config(tmp_path / "c.yaml") == TrainConfig()
+    (tmp_path / "partial.yaml").write_text("epochs: 7\nlr: 1e-3\nmodel:\n  history: 10\n")
+    cfg = load_config(tmp_path / "partial.yaml")
+    assert (cfg.epochs, cfg.lr, cfg.model.history, cfg.model.length) == (7, 1e-3, 10, 120)
+    assert cfg.with_overrides(epochs=3, seed=None).epochs == 3
+
+
+@pytest.mark.parametrize("text, message", [
+    ("epochz: 3\n", "unknown key"),
+    ("lr: -1\n", "'lr' must be a number"),
+    ("model:\n  history: 200\n", "history .* must be shorter"),
+    ("model:\n  x_dim: 12\n", "x_dim/y_dim must be 8/4"),
+    ("model:\n  residual: 1\n", "'residual' must be true or false"),
+])
+def test_bad_config_is_rejected_with_its_field(tmp_path, text, message):
+    (tmp_path / "bad.yaml").write_text(text)
+    with pytest.raises(ValueError, match=message):
+        load_config(tmp_path / "bad.yaml")
+
+
+def test_beta_schedule_is_cyclic_linear():
+    total, cycles = 400, 4  # cycles of 100 steps, ramp over the first 50
+    values = [beta_at(s, total, cycles, 0.5) for s in (0, 25, 50, 99, 100, 125, 399)]
+    assert values == pytest.approx([0.0, 0.5, 1.0, 1.0, 0.0, 0.5, 1.0])
+
+
+# ----------------------------------------------------------------------------- learning
+
+
+def test_loss_decreases_on_a_tiny_dataset():
+    w = cut_windows([carry_episode(i, 60) for i in range(4)], length=20, stride=10)
+    torch.manual_seed(0)
+    net = VRNN(VRNNConfig(embed_hidden=16, coder_hidden=32, rnn_hidden=16, history=5, length=20))
+    net.set_normalization(**fit_normalization(w))
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    x, mask = torch.from_numpy(w.x), torch.from_numpy(w.mask)
+    gen = torch.Generator().manual_seed(0)
+    losses = []
+    for _ in range(40):
+        recon, kl = net.elbo_terms(x, mask, torch.randn((len(x), 20, 6), generator=gen))
+        loss = (recon.sum() + 0.1 * kl.sum()) / mask.sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert np.mean(losses[-5:]) < 0.75 * np.mean(losses[:5])
+
+
+def test_same_seed_same_run_and_outputs(dataset, tmp_path):
+    runs = [train(dataset, tmp_path / name, tiny_config(epochs=2, seed=seed), progress=False, log=lambda s: None)
+            for name, seed in (("a", 0), ("b", 0), ("c", 1))]
+    hist = [json.loads((tmp_path / name / "history.json").read_text()) for name in "abc"]
+    keys = ("train_loss", "val_loss", "val_ade_px")
+    assert [[h[k] for k in keys] for h in hist[0]] == [[h[k] for k in keys] for h in hist[1]]
+    assert hist[0][-1]["val_loss"] != hist[2][-1]["val_loss"]
+    assert runs[0]["best"] == runs[1]["best"]
+    sd_a, sd_b = (read_checkpoint(tmp_path / name / "best.pt")["state_dict"] for name in "ab")
+    assert all(torch.equal(sd_a[k], sd_b[k]) for k in sd_a)
+    for name in "abc":  # the run directory holds the documented files
+        assert {p.name for p in (tmp_path / name).iterdir()} >= {"config.yaml", "last.pt", "best.pt", "history.json", "tb"}
+    model = load_model(tmp_path / "a")
+    assert model.config.rnn_hidden == 16 and model.meta["epoch"] >= 1
+
+
+def test_resume_refuses_other_configs_and_fresh_runs_refuse_old_dirs(dataset, tmp_path):
+    train(dataset, tmp_path / "r", tiny_config(epochs=1), progress=False, log=lambda s: None)
+    with pytest.raises(FileExistsError, match="--resume"):
+        train(dataset, tmp_path / "r", tiny_config(epochs=1), progress=False, log=lambda s: None)
+    with pytest.raises(ValueError, match=r"lr=0\.01 \(run has 0\.0008\)"):
+        train(dataset, tmp_path / "r", tiny_config(epochs=1, lr=0.01), resume=True, progress=False)
+    with pytest.raises(FileNotFoundError, match="nothing to resume"):
+        train(dataset, tmp_path / "none", resume=True, progress=False)
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-c", "import sys; from cocarry.ui.cli import main; sys.exit(main(sys.argv[1:]))", *args]
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(ROOT / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")}
+
+
+def test_resume_after_kill_reproduces_the_uninterrupted_run(dataset, tmp_path):
+    config = tmp_path / "tiny.yaml"
+    config.write_text(yaml.safe_dump({**TINY, "epochs": 5, "figure_every": 0}))
+    base = ["train", "--data", str(dataset), "--config", str(config), "--quiet"]
+    subprocess.run(_cli(*base, "--out", str(tmp_path / "full")), check=True, env=_env(), capture_output=True)
+    proc = subprocess.Popen(_cli(*base, "--out", str(tmp_path / "killed")), env=_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    history = tmp_path / "killed" / "history.json"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if history.exists() and len(json.loads(history.read_text())) >= 2:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    done_before = len(json.loads(history.read_text()))
+    assert done_before < 5, "the run finished before it could be killed"
+    subprocess.run(_cli("train", "--data", str(dataset), "--out", str(tmp_path / "killed"), "--resume", "--quiet"),
+                   check=True, env=_env(), capture_output=True)
+    full = json.loads((tmp_path / "full" / "history.json").read_text())
+    resumed = json.loads(history.read_text())
+    keys = ("epoch", "step", "train_loss", "train_kl", "val_loss", "val_ade_px", "beta", "lr")
+    assert [[r[k] for k in keys] for r in resumed] == [[r[k] for k in keys] for r in full]
+
+
+def test_train_and_eval_plans_command_lines(dataset, tmp_path, capsys):
+    config = tmp_path / "tiny.yaml"
+    config.write_text(yaml.safe_dump({**TINY, "epochs": 1}))
+    run = tmp_path / "run"
+    assert main(["train", "--data", str(dataset), "--out", str(run), "--config", str(config), "--quiet"]) == 0
+    assert "done: 1 epochs" in capsys.readouterr().out
+    out = tmp_path / "eval" / "plans.json"
+    assert main(["eval", "plans", "--data", str(dataset), "--split", "test_holdout", "--model", str(run),
+                 "--json", str(out), "--samples", "4", "--horizon", "15", "--every", "20"]) == 0
+    result = json.loads(out.read_text())
+    assert set(result["sources"]) == {"vrnn", "rrt"}  # RRT beside the VRNN, same protocol
+    for name, s in result["sources"].items():
+        assert s["starts"] >= 2 and s["n_samples"] == 4, name
+        assert set(s["fd_1e3_per_dim"]) == {"x", "y", "theta"} and s["l2"] > 0
+    assert result["sources"]["vrnn"]["starts"] == result["sources"]["rrt"]["starts"]
+    assert Path(result["figure"]).is_file()
+    assert main(["eval", "plans", "--data", str(dataset), "--split", "unseen_map", "--json", str(out)]) == 2
+    assert "no episodes" in capsys.readouterr().err

@@ -1,0 +1,104 @@
+"""The VRNN receding-horizon planner: scoring, real-time fallback, the partner protocol."""
+
+import numpy as np
+import pytest
+import torch
+
+from cocarry.models.motion import MotionModel
+from cocarry.models.vrnn import VRNN, VRNNConfig
+from cocarry.partners.protocol import PartnerError, make_partner, observation
+from cocarry.planners.vrnn_planner import PlannerConfig, VRNNPlanner, score_candidates
+from cocarry.sim import geometry
+from cocarry.sim.scenario import Scenario
+
+SC = Scenario(table_init=[300, 300, 0], goal=[900, 300], obstacles=[[600, 300]], obstacle_sizes=[[50, 50]], name="t")
+
+
+@pytest.fixture(scope="module")
+def random_model():
+    torch.manual_seed(0)
+    return MotionModel(VRNN(VRNNConfig(history=10, length=40)))
+
+
+def straight(y: float, x_end: float = 800.0, n: int = 60) -> np.ndarray:
+    xs = np.linspace(320, x_end, n)
+    return np.stack([xs, np.full(n, y), np.zeros(n)], axis=1)
+
+
+def test_scorer_ranks_a_colliding_future_below_a_clear_one():
+    through = straight(300.0)  # drives into the obstacle at x = 600
+    around = straight(150.0)  # passes above it
+    scores, codes = score_candidates(np.stack([through, around]), SC, 5.0, 5.0)
+    assert codes.tolist() == [geometry.OBSTACLE, geometry.NONE]
+    assert scores[1] > scores[0]
+
+
+def test_scorer_rewards_reaching_the_goal_early():
+    far = straight(150.0, x_end=700.0)
+    reach = np.concatenate([straight(150.0, x_end=700.0)[:30], np.linspace([700, 150, 0], [900, 300, 0], 30)])
+    scores, codes = score_candidates(np.stack([far, reach]), SC, 5.0, 5.0)
+    assert codes[1] == geometry.SUCCESS and scores[1] > scores[0]
+    # a penalty counts every step after the collision: colliding later costs less
+    early = np.concatenate([np.linspace([320, 300, 0], [580, 300, 0], 20), np.tile([580, 300, 0], (40, 1))])
+    late = np.concatenate([np.linspace([320, 300, 0], [580, 300, 0], 50), np.tile([580, 300, 0], (10, 1))])
+    s, c = score_candidates(np.stack([early, late]), SC, 5.0, 5.0)
+    assert c.tolist() == [geometry.OBSTACLE, geometry.OBSTACLE] and s[1] > s[0]
+
+
+def obs_at(step: int, pose, last=(0.0, 0.0)) -> dict:
+    state = np.r_[pose, 0.0, 0.0, 0.0]
+    return observation(step / 30, step, state, np.asarray(last))
+
+
+def test_plans_every_frame_offline_and_tracks_its_plan(random_model):
+    p = VRNNPlanner("robot", np.random.default_rng(0), PlannerConfig(realtime=False, n_candidates=8), model=random_model)
+    p.reset(SC.to_dict())
+    for t in range(5):
+        a = p.act(obs_at(t, SC.table_init))
+        assert a.shape == (2,) and np.all(np.abs(a) <= 1)
+    d = p.diagnostics
+    assert d.cycles == 5 and d.skipped == 0
+    assert d.candidates.shape == (8, 90, 3) and d.scores.shape == (8,)
+    assert np.array_equal(p.last_plan, d.candidates[d.chosen])
+
+
+def test_a_late_cycle_keeps_the_previous_plan(random_model):
+    cfg = PlannerConfig(realtime=True, budget_s=1e-6, n_candidates=8)  # any cycle is too slow
+    p = VRNNPlanner("robot", np.random.default_rng(0), cfg, model=random_model)
+    p.reset(SC.to_dict())
+    p.act(obs_at(0, SC.table_init))  # the first plan is always made
+    first = p.last_plan.copy()
+    for t in range(1, 4):
+        p.act(obs_at(t, SC.table_init))
+    assert p.diagnostics.cycles == 1 and p.diagnostics.skipped == 3 and p.diagnostics.late == 1
+    assert np.array_equal(p.last_plan, first)
+
+
+def test_same_seed_same_plans(random_model):
+    def plans(seed):
+        p = VRNNPlanner("robot", np.random.default_rng(seed), PlannerConfig(realtime=False, n_candidates=8), model=random_model)
+        p.reset(SC.to_dict())
+        return [p.act(obs_at(t, SC.table_init)).tolist() for t in range(3)], p.last_plan.copy()
+
+    (a1, p1), (a2, p2), (_, p3) = plans(1), plans(1), plans(2)
+    assert a1 == a2 and np.array_equal(p1, p2) and not np.array_equal(p1, p3)
+
+
+def test_team_allocation_gives_each_end_its_share(random_model):
+    cfg = PlannerConfig(realtime=False, n_candidates=8, allocation="team")
+    robot = VRNNPlanner("robot", np.random.default_rng(3), cfg, model=random_model)
+    human = VRNNPlanner("human", np.random.default_rng(3), cfg, model=random_model)
+    for p in (robot, human):
+        p.reset(SC.to_dict())
+    a_r, a_h = robot.act(obs_at(0, SC.table_init)), human.act(obs_at(0, SC.table_init))
+    full = robot.controller.act(obs_at(0, SC.table_init), robot._waypoint(0))
+    assert np.allclose(a_r, full[:2]) and np.allclose(a_h, full[2:])
+
+
+def test_options_in_the_partner_spec():
+    with pytest.raises(PartnerError, match="key=value"):
+        make_partner("idle?oops", "robot", np.random.default_rng(0))
+    with pytest.raises(PartnerError, match="does not take options"):
+        make_partner("idle?x=1", "robot", np.random.default_rng(0))
+    with pytest.raises(ValueError, match="allocation"):
+        PlannerConfig(allocation="both")
