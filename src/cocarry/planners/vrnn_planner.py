@@ -61,7 +61,8 @@ class PlannerConfig:
 
     n_candidates: int = 64
     horizon_s: float = 3.0
-    lookahead_s: float = 0.4
+    temperature: float = 1.0  # scale of the prior's noise: > 1 spreads the candidates wider
+    lookahead_s: float = 1.5
     plan_every: int = 1
     collision_penalty: float = 5.0
     goal_bonus: float = 5.0
@@ -69,14 +70,15 @@ class PlannerConfig:
     realtime: bool = True
     allocation: str = "end"  # "end": own end only; "team": co-planning share
     partner_force: str = "estimate"
+    normalize: str = "unit"  # force normalisation (cocarry.planners.control): "unit" or "saturate"
     kp: Any = TRACKING_KP
     model: str | None = None  # checkpoint file or run directory; None = shipped default
 
     def __post_init__(self) -> None:
         if self.n_candidates < 1 or self.plan_every < 1:
             raise ValueError(f"n_candidates and plan_every must be >= 1, got {self.n_candidates}, {self.plan_every}")
-        if not (self.horizon_s > 0 and self.lookahead_s >= 0 and self.budget_s > 0):
-            raise ValueError("horizon_s and budget_s must be > 0 and lookahead_s >= 0")
+        if not (self.horizon_s > 0 and self.lookahead_s >= 0 and self.budget_s > 0 and self.temperature > 0):
+            raise ValueError("horizon_s, budget_s and temperature must be > 0 and lookahead_s >= 0")
         if self.allocation not in ("end", "team"):
             raise ValueError(f"allocation must be 'end' or 'team', got {self.allocation!r}")
 
@@ -131,10 +133,10 @@ class VRNNPlanner:
         self.model = model or shared_model(self.config.model)
         c = self.config
         if c.allocation == "team":
-            self.controller: EndController | TeamController = TeamController(c.kp)
+            self.controller: EndController | TeamController = TeamController(c.kp, c.normalize)
             self.wants_partner_force = False
         else:
-            self.controller = EndController(role, c.kp, c.partner_force)
+            self.controller = EndController(role, c.kp, c.partner_force, c.normalize)
             self.wants_partner_force = self.controller.wants_partner_force
         k = self.model.frame_skip
         self.horizon = max(1, round(c.horizon_s / (FRAME * k)))
@@ -183,7 +185,8 @@ class VRNNPlanner:
     def _plan_cycle(self, frame: int) -> None:
         start = time.perf_counter()
         c = self.config
-        futures = self._state.rollout(c.n_candidates, self.horizon, rng=self.rng)
+        noise = self.model.noise(c.n_candidates, self.horizon, self.rng) * np.float32(c.temperature)
+        futures = self._state.rollout(c.n_candidates, self.horizon, noise=noise)
         scores, _ = score_candidates(futures, self._packed, c.collision_penalty, c.goal_bonus)
         best = int(np.argmax(scores))
         self._plan, self._plan_frame = futures[best], frame
