@@ -120,9 +120,7 @@ def _hil(data: Path, out: Path, planners: dict[str, str], settings: Settings, ti
         for planner, spec in planners.items():
             for human in ("simulated", "playback"):
                 human_spec = "sim-human" if human == "simulated" else f"data:{data}/{split}"
-                cell = tasks_for(scenarios, spec, human_spec, settings.seed, ground_truth=files)
-                base = len(tasks)
-                cell = [type(t)(**{**asdict(t), "index": base + t.index}) for t in cell]
+                cell = tasks_for(scenarios, spec, human_spec, settings.seed, ground_truth=files, first_index=len(tasks))
                 cells.append({"maps": short, "planner": planner, "human": human, "tasks": cell})
                 tasks += cell
     with timer.part("table2/episodes"):

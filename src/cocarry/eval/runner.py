@@ -147,8 +147,9 @@ def run_sweep(
     """Run every task (cached ones are read back) and return summaries in task order."""
     out = Path(out_dir)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
-    todo = [t for t in tasks if not (out / f"{t.key}.json").exists()]
-    results: dict[int, dict] = {t.index: run_task(t, out) for t in tasks if t not in todo}
+    cached = {t.index for t in tasks if (out / f"{t.key}.json").exists()}
+    todo = [t for t in tasks if t.index not in cached]
+    results: dict[int, dict] = {t.index: run_task(t, out) for t in tasks if t.index in cached}
     bar = None
     if progress and todo:
         from tqdm.auto import tqdm
@@ -181,7 +182,9 @@ def tasks_for(
     *,
     ground_truth: Sequence[str | None] | None = None,
     max_steps: int = MAX_STEPS,
+    first_index: int = 0,
 ) -> list[Task]:
+    """One task per scenario, indexed from ``first_index`` (several cells can share a sweep)."""
     scenarios = list(scenarios)
     gt = list(ground_truth) if ground_truth is not None else [None] * len(scenarios)
-    return [Task(i, sc, robot, human, seed, max_steps, g) for i, (sc, g) in enumerate(zip(scenarios, gt))]
+    return [Task(first_index + i, sc, robot, human, seed, max_steps, g) for i, (sc, g) in enumerate(zip(scenarios, gt))]

@@ -37,9 +37,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from .params import DEFAULT_PARAMS, TableParams
-from .scenario import Scenario
-from .table_carry import MAX_STEPS, TableCarryEnv
+from .table_carry import TableCarryEnv
 
 AGENTS = ("robot", "human")  # the reference's joint-action order
 AGENT_ACTION_DIM = 2
@@ -55,20 +53,10 @@ class TableCarryParallelEnv(ParallelEnv):
         "render_fps": TableCarryEnv.metadata["render_fps"],
     }
 
-    def __init__(
-        self,
-        render_mode: str | None = None,
-        map_set: str = "train",
-        scenario: Scenario | dict | None = None,
-        params: TableParams = DEFAULT_PARAMS,
-        max_steps: int = MAX_STEPS,
-        interaction_penalty: float = 0.0,
-        render_scale: float = 1.0,
-    ) -> None:
-        self.env = TableCarryEnv(
-            render_mode=render_mode, map_set=map_set, scenario=scenario, params=params,
-            max_steps=max_steps, interaction_penalty=interaction_penalty, render_scale=render_scale,
-        )
+    def __init__(self, render_mode: str | None = None, **env_kwargs: Any) -> None:
+        """``env_kwargs`` are :class:`TableCarryEnv`'s (map_set, scenario, params, max_steps,
+        interaction_penalty, render_scale): this env wraps one and shares its contract."""
+        self.env = TableCarryEnv(render_mode=render_mode, **env_kwargs)
         self.render_mode = render_mode
         self.possible_agents = list(AGENTS)
         self.agents: list[str] = []
