@@ -1,16 +1,18 @@
 """The default synthetic dataset: build time and how human-like and multimodal its people are.
 
 Builds the paper-sized dataset (``cocarry data build``) into a temporary directory, times it,
-and reports: build time, demonstrations/s, the pairs' success rate, completion times, speed and
-its variation within episodes, interaction forces, idle moments, route classes per training
+and reports: build time, demonstrations/s, the pairs' success rate (over every attempt),
+successful runs discarded for their route (the build's route balance), completion times, speed
+and its variation within episodes, interaction forces, idle moments, route classes per training
 configuration with an obstacle in the way (the share of those where at least two classes each
-take >= 20 %), per-pair speed and route preference, and the speed of the person model and the
-episode runner. Targets: build < 60 s on 2 cores; dyad success 80-95 %; mean completion time
-15-20 s (the paper's people took about 16-18 s).
+take >= 20 %: issue #3's rule, which the balanced build meets by design), per-pair speed and
+route preference, and the speed of the person model and the episode runner. Targets: build < 60 s
+on 2 cores; dyad success 80-95 %; mean completion time 15-20 s (the paper's people took about
+16-18 s); the route rule on every such configuration.
 
-With ~5 demonstrations per configuration the 20 % rule is coarse (1 of 5 counts), so a probe
-also replays every such configuration ``--probe`` times with the 5 training pairs and applies
-the rule to those larger samples.
+The people's own route choice, without the balance: a probe replays every such configuration
+``--probe`` times with the 5 training pairs, applies the rule to those larger samples, and tells
+how many configurations dataset-sized draws from them would pass.
 
     python benchmarks/bench_data.py [--json] [--workers W] [--seed S] [--probe N] [--plot PATH]
 """
@@ -190,6 +192,7 @@ def main() -> None:
         "attempts_per_s": dyads["overall"]["attempts"] / build_s,
         "dyad_success_rate": dyads["overall"]["success_rate"],
         "dyad_success_rate_per_split": {s: v["success_rate"] for s, v in dyads["per_split"].items()},
+        "route_rejections": dyads["overall"]["route_rejections"],
         "failures": dyads["overall"]["failures"],
         "completion_s_train_val": {"mean": float(durations.mean()), "std": float(durations.std()),
                                    "min": float(durations.min()), "max": float(durations.max())},
@@ -234,7 +237,8 @@ def report(s: dict) -> None:
     print(f"build: {s['build_s']:.1f} s for {s['demonstrations']} demonstrations ({s['attempts']} attempts): "
           f"{s['demonstrations_per_s']:.1f} demos/s, {s['attempts_per_s']:.1f} attempts/s (target < 60 s)")
     print(f"dyad success rate {s['dyad_success_rate']:.1%}  per split "
-          + ", ".join(f"{k} {v:.1%}" for k, v in s["dyad_success_rate_per_split"].items()) + f"  failures {s['failures']}")
+          + ", ".join(f"{k} {v:.1%}" for k, v in s["dyad_success_rate_per_split"].items()) + f"  failures {s['failures']}"
+          + f"  route rejections {s['route_rejections']}")
     print(f"completion time {c['mean']:.2f} +- {c['std']:.2f} s [{c['min']:.1f}, {c['max']:.1f}] (paper: ~16-18 s)")
     print(f"speed {s['mean_speed_px_s']:.1f} px/s, within-episode CV {s['within_episode_speed_cv']:.2f}")
     f = s["abs_interaction_force_fraction_of_max"]

@@ -17,11 +17,27 @@ Demonstrations are successful runs: a pair retries a slot (with fresh randomness
 reaches the goal, as the paper's people redid failed trials; failed attempts are not stored, but
 counted per outcome and reported in ``dataset.json`` as the pairs' own success rate.
 
+Route balance (curated, not behaviour). Left to themselves the simulated people, like real ones,
+favour one way round an obstacle, and with 5-6 demonstrations a configuration can end up with a
+single route. So the design fixes some routes, as an experimenter curating demonstrations would:
+on every pool configuration with an obstacle in the way (:func:`~cocarry.data.routes.obstacles_in_way`)
+``ceil(route_share * k)`` of its k slots (``Design.route_share``, 20 %: 1 of 5, 2 of 6) must take
+the route above the first such obstacle and as many the route below it, each the whole route class
+of the plain detour on that side (:func:`~cocarry.data.routes.detour_class`; fixing only the side
+at one obstacle would leave a 6-slot configuration with several obstacles free to split each side
+over two classes). Those slots go to different pairs where there are enough (drawn by the plan);
+the rest are free. A slot with a required route keeps retrying, up to ``Design.max_route_attempts``
+attempts, until a *successful* run takes that route; successful runs on another route are
+discarded and counted as route rejections. So every such configuration with 2 or more slots has
+at least two route classes with at least ``route_share`` of its demonstrations each, while how the
+people move is untouched: only which successful runs are kept changes. The success rate counts
+every attempt, rejected successes as successes. The test splits are not balanced.
+
 Reproducibility. Everything derives from the seed: the population (``Population(seed)``), the
-plan of which pair plays which configuration in which split, and each attempt's randomness,
-seeded by ``SeedSequence(seed, spawn_key=(group, slot, attempt))``. So the same seed gives the
-same arrays whatever the number of workers or the order in which they finish; the episode files
-differ only in their ``created`` time stamps.
+plan of which pair plays which configuration in which split on which required route, and each
+attempt's randomness, seeded by ``SeedSequence(seed, spawn_key=(group, slot, attempt))``. So the
+same seed gives the same arrays whatever the number of workers or the order in which they finish;
+the episode files differ only in their ``created`` time stamps.
 
 Resuming. Each slot has a fixed file name, ``<split>/ep-<slot:06d>-<scenario>.npz``, written
 atomically when its demonstration is done. Rerunning into the same directory generates only the
@@ -34,13 +50,14 @@ from __future__ import annotations
 
 import functools
 import logging
+import math
 import multiprocessing
 import os
 import threading
 import time
 from collections import Counter
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -54,10 +71,11 @@ from .dataset import MANIFEST, SPLITS, create_dataset_dir, episode_files, read_m
 from .episode import EpisodeError, load_episode, save_episode
 from .recorder import scenario_slug
 from .rollout import run_episode
+from .routes import ABOVE, BELOW, detour_class, obstacles_in_way, route_class
 
 log = logging.getLogger(__name__)
 
-GENERATOR = "cocarry.partners.person/v1"
+GENERATOR = "cocarry.partners.person/v2"  # v2: route-balanced pool
 # seed streams: participants use spawn key (i,), attempts (group, slot, attempt), the plan this
 _GROUP_CODE = {"pool": 0, "test_holdout": 1, "unseen_map": 2}
 _PLAN_KEY = (0, 0)
@@ -81,13 +99,18 @@ class Design:
     unseen_maps: str = "unseen"
     max_steps: int = 1000
     max_attempts: int = 40  # per slot; a pair that keeps failing one slot is an error
+    route_share: float = 0.2  # per side, of each contested configuration's pool slots (0: none)
+    max_route_attempts: int = 200  # per slot with a required route (it also discards successes)
 
     def __post_init__(self) -> None:
-        for name in ("n_pool", "n_holdout", "n_unseen", "train_pairs", "test_pairs", "max_steps", "max_attempts"):
+        for name in ("n_pool", "n_holdout", "n_unseen", "train_pairs", "test_pairs", "max_steps", "max_attempts",
+                     "max_route_attempts"):
             if getattr(self, name) < 1:
                 raise ValueError(f"Design.{name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 <= self.val_fraction < 1.0:
             raise ValueError(f"Design.val_fraction must be in [0, 1), got {self.val_fraction}")
+        if not 0.0 <= self.route_share <= 0.5:
+            raise ValueError(f"Design.route_share must be in [0, 0.5] (a share per side), got {self.route_share}")
 
 
 DEFAULT_DESIGN = Design()
@@ -97,7 +120,8 @@ QUICK_DESIGN = Design(n_pool=40, n_holdout=5, n_unseen=5)
 @dataclass(frozen=True)
 class Slot:
     """One demonstration to produce: which group and index (its seed and file name), split,
-    map set and configuration index, and which pair plays it."""
+    map set and configuration index, which pair plays it, and the route class it must take
+    (None: free)."""
 
     group: str
     index: int
@@ -105,6 +129,7 @@ class Slot:
     map_set: str
     config: int
     pair: int
+    route: str | None = None
 
     @property
     def participants(self) -> tuple[str, str]:
@@ -149,7 +174,40 @@ def plan(seed: int, design: Design = DEFAULT_DESIGN) -> list[Slot]:
         chosen = rng.choice(n_cfg, size=n, replace=n > n_cfg).tolist()
         slots += [Slot(group, i, group, map_set, c, first_new + i % design.test_pairs) for i, c in enumerate(chosen)]
         first_new += design.test_pairs
-    return slots
+    return _balance_routes(slots, design, rng)  # drawn last: the draws above are as in v1
+
+
+def _per_side(share: float, k: int) -> int:
+    """Slots per side among a configuration's ``k``: the fewest that make up ``share`` of them
+    (``ceil``, with a hair of tolerance for 0.2 * 15 = 3.0000000000000004), at most half."""
+    return min(math.ceil(share * k - 1e-9), k // 2)
+
+
+def _balance_routes(slots: list[Slot], design: Design, rng: np.random.Generator) -> list[Slot]:
+    """The pool slots with their required routes (module docstring): per contested
+    configuration, the first ``n`` of its slots in a random order that puts each pair's first
+    slot before any pair's second take side "a", the next ``n`` side "b"."""
+    if design.route_share == 0.0:
+        return slots
+    maps = get_map_set(design.train_maps)
+    by_config: dict[int, list[int]] = {}
+    for i, s in enumerate(slots):
+        if s.group == "pool":
+            by_config.setdefault(s.config, []).append(i)
+    out = list(slots)
+    for c in sorted(by_config):
+        scenario = maps[c]
+        n = _per_side(design.route_share, len(by_config[c]))
+        if n == 0 or not obstacles_in_way(scenario):
+            continue
+        firsts, repeats, seen = [], [], set()
+        for i in rng.permutation(by_config[c]).tolist():
+            (repeats if slots[i].pair in seen else firsts).append(i)
+            seen.add(slots[i].pair)
+        routes = [detour_class(scenario, side) for side in (ABOVE, BELOW)]
+        for j, i in enumerate((firsts + repeats)[: 2 * n]):
+            out[i] = replace(slots[i], route=routes[j // n])
+    return out
 
 
 def _stratified_val(configs: list[int], fraction: float, rng: np.random.Generator) -> set[int]:
@@ -192,13 +250,16 @@ def _population(seed: int) -> Population:
 
 
 def make_demonstration(root: str | os.PathLike[str], seed: int, design: Design, slot: Slot) -> dict[str, Any]:
-    """Let the slot's pair attempt its configuration until it succeeds; save the success.
-    Returns the attempt counts (``attempts``, ``failures`` per outcome, ``steps``)."""
+    """Let the slot's pair attempt its configuration until it succeeds (on the slot's route, if
+    it has one); save that success. Returns the attempt counts (``attempts``, ``failures`` per
+    outcome, ``route_rejections``: successes on another route, ``steps``)."""
     scenario = get_map_set(slot.map_set)[slot.config]
     population = _population(seed)
     robot_id, human_id = slot.participants
     failures: Counter[str] = Counter()
-    for attempt in range(design.max_attempts):
+    rejected: Counter[str] = Counter()  # route class of each successful run not kept
+    cap = design.max_attempts if slot.route is None else design.max_route_attempts
+    for attempt in range(cap):
         ep_seed = attempt_seed(seed, slot, attempt)
         rng_robot, rng_human = (np.random.default_rng(s) for s in np.random.SeedSequence(ep_seed).spawn(2))
         ep = run_episode(
@@ -219,16 +280,28 @@ def make_demonstration(root: str | os.PathLike[str], seed: int, design: Design, 
                     "pair": f"pair{slot.pair}",
                     "attempt": attempt,
                     "failed_attempts": dict(sorted(failures.items())),
+                    "route_required": slot.route,
+                    "route_rejections": sum(rejected.values()),
                 },
             },
         )
-        if ep.success:
+        if not ep.success:
+            failures[ep.outcome] += 1
+            continue
+        route = route_class(ep) if slot.route is not None else None
+        if route == slot.route:
             save_episode(ep, slot_path(root, slot, scenario.name))
-            return {"attempts": attempt + 1, "failures": dict(failures), "steps": ep.n_steps}
-        failures[ep.outcome] += 1
+            return {"attempts": attempt + 1, "failures": dict(failures), "route_rejections": sum(rejected.values()),
+                    "steps": ep.n_steps}
+        rejected[route] += 1
+    who = f"pair {slot.pair} ({robot_id}, {human_id})"
+    where = f"{scenario.name} ({slot.split} slot {slot.index})"
+    if slot.route is None:
+        raise RuntimeError(f"{who} failed {cap} attempts at {where}; outcomes {dict(failures)}")
     raise RuntimeError(
-        f"pair {slot.pair} ({robot_id}, {human_id}) failed {design.max_attempts} attempts at "
-        f"{scenario.name} ({slot.split} slot {slot.index}); outcomes {dict(failures)}"
+        f"{who} never took the required route {slot.route!r} at {where} in {cap} attempts: successes "
+        f"took {dict(rejected)}, failures {dict(failures)}. Raise Design.max_route_attempts, or lower "
+        f"Design.route_share (0 turns route balancing off)"
     )
 
 
@@ -259,13 +332,18 @@ def _check_directory(root: Path, seed: int, config: dict[str, Any]) -> bool:
     :class:`DatasetMismatchError` if it holds anything it must not be mixed with."""
     if (root / MANIFEST).exists():
         manifest = read_manifest(root)
-        if manifest.get("seed") != seed or manifest.get("config") != config:
-            theirs = f"seed={manifest.get('seed')!r}, quick={manifest.get('config', {}).get('quick')!r}"
+        theirs = manifest.get("config") or {}
+        differ = (["seed"] if manifest.get("seed") != seed else []) + [
+            k for k in sorted(set(theirs) | set(config)) if theirs.get(k) != config.get(k)
+        ]
+        if differ:
+            older = " (made by another version of cocarry: rebuild it)" if "generator" in differ else ""
             raise DatasetMismatchError(
-                f"{root} already holds a dataset built with {theirs} (generator "
-                f"{manifest.get('config', {}).get('generator')!r}); this build asks for seed={seed!r}, "
-                f"quick={config['quick']!r} ({config['generator']!r}). Refusing to mix them: choose another "
-                f"--out directory, or delete {root} to rebuild."
+                f"{root} already holds a dataset built with seed={manifest.get('seed')!r}, "
+                f"quick={theirs.get('quick')!r} (generator {theirs.get('generator')!r}); this build asks for "
+                f"seed={seed!r}, quick={config['quick']!r} ({config['generator']!r}): they differ in "
+                f"{', '.join(differ)}{older}. Refusing to mix them: build into another directory, or delete "
+                f"{root} to rebuild."
             )
         return True
     stray = [p for split in SPLITS for p in episode_files(root, split)]
@@ -288,7 +366,8 @@ def _gather_done(root: Path, slots: list[Slot]) -> tuple[list[int], dict[int, di
             continue
         try:
             extra = load_episode(path).extra
-            done[pos] = {"attempts": int(extra["attempt"]) + 1, "failures": dict(extra["failed_attempts"])}
+            done[pos] = {"attempts": int(extra["attempt"]) + 1, "failures": dict(extra["failed_attempts"]),
+                         "route_rejections": int(extra["route_rejections"])}
         except (EpisodeError, KeyError, TypeError, ValueError) as exc:
             log.warning("redoing %s: %s", path, exc)
             path.unlink(missing_ok=True)
@@ -297,19 +376,23 @@ def _gather_done(root: Path, slots: list[Slot]) -> tuple[list[int], dict[int, di
 
 
 def _summary(slots: list[Slot], stats: dict[int, dict[str, Any]]) -> dict[str, Any]:
-    """The pairs' own success rate (demonstrations / attempts) and failures per outcome,
-    overall and per split and per pair."""
+    """The pairs' own success rate (successful attempts / all attempts; a success discarded
+    for its route counts as a success), failures per outcome and route rejections, overall and
+    per split and per pair."""
 
     def rate(positions: Iterable[int]) -> dict[str, Any]:
         positions = [p for p in positions if p in stats]
         attempts = sum(stats[p]["attempts"] for p in positions)
+        rejections = sum(stats[p]["route_rejections"] for p in positions)
         failures: Counter[str] = Counter()
         for p in positions:
             failures.update(stats[p]["failures"])
         return {
             "demonstrations": len(positions),
             "attempts": attempts,
-            "success_rate": len(positions) / attempts if attempts else None,
+            "successes": len(positions) + rejections,
+            "route_rejections": rejections,
+            "success_rate": (len(positions) + rejections) / attempts if attempts else None,
             "failures": dict(sorted(failures.items())),
         }
 
@@ -360,12 +443,16 @@ def build_dataset(
             f"{design.train_pairs} simulated pairs on {design.train_maps!r}; {design.n_holdout} test_holdout "
             f"({design.train_maps!r}) and {design.n_unseen} unseen_map ({design.unseen_maps!r}) by "
             f"{design.test_pairs} new pairs each; only successful runs are demonstrations"
+            + (f"; on each {design.train_maps!r} configuration with an obstacle in the way, {design.route_share:.0%} "
+               "(rounded up) of its train+val demonstrations take the detour above it and as many the one below"
+               if design.route_share else "")
         ),
         "participants": {p: population.traits(p).to_dict() for p in participants},
     }
     write_manifest(root, seed=seed, config=config, complete=False, **fields)
 
-    jobs = [(str(root), seed, design, pos, slots[pos]) for pos in todo]
+    # the long jobs (slots with a required route) first, so no worker is left with one at the end
+    jobs = [(str(root), seed, design, pos, slots[pos]) for pos in sorted(todo, key=lambda p: slots[p].route is None)]
 
     def new_bar():
         if not progress:

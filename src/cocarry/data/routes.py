@@ -11,7 +11,8 @@ single class ``"direct"``.
 
 :func:`obstacles_in_way` tells which obstacles force a choice at all: those a level table slid
 straight from start to goal would hit. Only configurations with such an
-obstacle can be expected to show several route classes.
+obstacle can be expected to show several route classes. :func:`detour_class` names, for either
+side of such an obstacle, the route class of the plainest way round it on that side.
 """
 
 from __future__ import annotations
@@ -56,6 +57,28 @@ def obstacles_in_way(scenario: Scenario, reach: float = TABLE_HALF_WIDTH) -> lis
         if _segment_rect_distance(x0, y0, x1, y1, cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2) <= reach:
             out.append(k)
     return out
+
+
+def detour_class(scenario: Scenario, side: str, obstacle: int | None = None) -> str:
+    """The route class of the shortest detour round ``obstacle`` (default: the first of
+    :func:`obstacles_in_way`) on ``side`` ("a" or "b"): straight from the start to the point just
+    clear of it on that side (its edge plus :data:`TABLE_HALF_WIDTH`, level table), then straight
+    to the goal. It fixes the sides of the other obstacles a pair keeping to that side would most
+    plainly take, so that demonstrations can be asked for one whole route class."""
+    if side not in (ABOVE, BELOW):
+        raise ValueError(f"detour_class: side must be {ABOVE!r} or {BELOW!r}, got {side!r}")
+    if obstacle is None:
+        in_way = obstacles_in_way(scenario)
+        if not in_way:
+            raise ValueError(f"detour_class: no obstacle stands in the way in {scenario.name or 'this scenario'}")
+        obstacle = in_way[0]
+    if obstacle not in between_obstacles(scenario):
+        raise ValueError(f"detour_class: obstacle {obstacle} of {scenario.name or 'this scenario'} does not lie "
+                         "between start and goal in x")
+    (cx, cy), (_, h) = scenario.obstacles[obstacle].tolist(), scenario.obstacle_sizes[obstacle].tolist()
+    clear = h / 2 + TABLE_HALF_WIDTH
+    via = (cx, cy - clear if side == ABOVE else cy + clear)
+    return route_class(np.array([scenario.table_init[:2].tolist(), via, scenario.goal.tolist()]), scenario)
 
 
 def _segment_rect_distance(x0: float, y0: float, x1: float, y1: float,

@@ -92,7 +92,8 @@ def _run_build(args: argparse.Namespace) -> int:
         counts = ", ".join(f"{k} {v}" for k, v in summary["counts"].items())
         print(f"dataset in {args.out} (seed {summary['seed']}): {counts}")
         print(f"dyad success rate {overall['success_rate']:.1%} ({overall['demonstrations']} demonstrations "
-              f"in {overall['attempts']} attempts; failures {overall['failures']})")
+              f"in {overall['attempts']} attempts; failures {overall['failures']}; successes not kept for "
+              f"their route {overall['route_rejections']})")
     return 0
 
 
