@@ -10,14 +10,18 @@ Each row is one step of the optimisation, timed on the same model and noise:
   matmul per input vector instead of one per layer, standardisation folded in);
 - ``torchscript_fused``: that loop compiled with ``torch.jit.script``;
 - ``numpy_fused``: that loop in numpy (float32);
-- ``numba_1thread``: the shipped kernel (hand-written blocked matmuls, fused element-wise
-  loops, rational tanh), serially;
+- ``numba_1thread``: the shipped kernel (matmuls as register tiles written in LLVM IR, fused
+  element-wise loops, rational tanh), serially;
 - ``numba_2threads``: the shipped default: the candidates split over two threads;
 - ``plan_cycle``: what a planner pays per frame: one ``IncrementalState.observe`` plus the
   rollout (2 threads).
 
 Times are wall-clock per rollout (p50, p99, min over ``--repeats``) and the CPU time summed
-over threads. The machine may be shared: repeat, look at the medians and the minimum.
+over threads. The numba rows also give ``gflop_s``: the matmuls' 2 x 113k FLOP per candidate
+and step over the p50 wall time (two cores' worth for ``numba_2threads``), against a ceiling
+of about 46 GFLOP/s per core here (AMD EPYC "Naples", Zen 1: its two FMA pipes are 128 bits
+wide, so one 8-wide FMA per cycle in all, at 2.9 GHz). The machine may be shared: repeat, look
+at the medians and the minimum.
 
     python benchmarks/bench_model.py [--json] [--repeats N]
 """
@@ -158,6 +162,12 @@ def numpy_fused(w: fast.Weights, h0: np.ndarray, state0: np.ndarray, goal: np.nd
 # ----------------------------------------------------------------------------- timing
 
 
+def rollout_macs(w: fast.Weights, n_layers: int) -> int:
+    """Multiply-adds per candidate and rollout step (the kernel's matmuls)."""
+    step = [w.wp2, w.wph, w.wz1, w.wz2, w.wq, w.wd2, w.wdo, w.wx1, w.wx2, w.wgx, w.wtop, *w.wmid[: n_layers - 1]]
+    return sum(m.shape[0] * m.shape[1] for m in step)
+
+
 def measure(fn: Callable[[], object], repeats: int) -> dict[str, float]:
     fn()  # warm-up
     wall, cpu = [], []
@@ -201,11 +211,14 @@ def bench_skip(frame_skip: int, repeats: int) -> dict[str, object]:
     }
     torch.set_num_threads(2)
     ref = model.rollout_torch(hist, SCENE, N_CANDIDATES, horizon, noise=noise)
+    flop = 2.0 * rollout_macs(w, net.config.rnn_layers) * N_CANDIDATES * horizon
     rows: dict[str, dict[str, float]] = {}
     for name, (fn, torch_threads) in variants.items():
         torch.set_num_threads(torch_threads)
         rows[name] = measure(fn, repeats if name.startswith("numba") else slow)
         rows[name]["max_xy_diff_px"] = float(np.abs(np.asarray(fn())[..., :2] - ref[..., :2]).max())
+        if name.startswith("numba"):
+            rows[name]["gflop_s"] = flop / rows[name]["p50_ms"] / 1e6
     torch.set_num_threads(2)
     state = model.incremental(SCENE)
     for pose in hist:
@@ -239,10 +252,13 @@ def main() -> None:
     for res in results["skips"]:
         print(f"\nframe skip {res['frame_skip']}: {res['candidates']} x {res['horizon_steps']} steps "
               f"(target p50 <= {res['target_p50_ms']} ms; torchscript compile {res['torchscript_compile_s']:.2f} s)")
-        print(f"  {'variant':20s} {'p50 ms':>8s} {'p99 ms':>8s} {'min ms':>8s} {'cpu ms':>8s} {'vs torch px':>12s}")
+        print(f"  {'variant':20s} {'p50 ms':>8s} {'p99 ms':>8s} {'min ms':>8s} {'cpu ms':>8s} {'vs torch px':>12s}"
+              f" {'GFLOP/s':>8s}")
         for name, row in res["rows"].items():
             diff = f"{row['max_xy_diff_px']:12.1e}" if "max_xy_diff_px" in row else ""
-            print(f"  {name:20s} {row['p50_ms']:8.2f} {row['p99_ms']:8.2f} {row['min_ms']:8.2f} {row['cpu_ms']:8.2f}{diff}")
+            rate = f" {row['gflop_s']:8.1f}" if "gflop_s" in row else ""
+            print(f"  {name:20s} {row['p50_ms']:8.2f} {row['p99_ms']:8.2f} {row['min_ms']:8.2f} {row['cpu_ms']:8.2f}"
+                  f"{diff}{rate}")
 
 
 if __name__ == "__main__":

@@ -7,7 +7,16 @@ replan budget) and how far such frame-budgeted calls overran, and the validity c
 throughput: checks per second during the searches (OMPL calling back into Python, RRT's own
 work included) and the bare callback rate (``SpaceInformation.isValid`` on random poses).
 
-    python benchmarks/bench_planner.py [--json] [--only rrt]
+vrnn: the VRNN receding-horizon planner (cocarry.planners.vrnn_planner, 64 candidates over 3 s)
+at the model's frame skip 1 (the shipped checkpoint) and 3 (an untrained model of that frame
+skip: the cost does not depend on the weights). ``cycle``: one full planning cycle per frame
+(``act`` with ``plan_every=1`` and no real-time guard: observe, rollout, scoring, control),
+median and p99, with the rollout and scoring parts timed alone. ``act``: the ``vrnn`` partner as
+it plays (defaults: planning every third frame, real-time guard on), p99 over every frame.
+Targets on 2 cores: cycle median <= 25 ms at skip 1 and <= 10 ms at skip 3, ``act`` p99 under
+33 ms (one 30 Hz frame) in every configuration.
+
+    python benchmarks/bench_planner.py [--json] [--only rrt|vrnn] [--frames N]
 """
 
 from __future__ import annotations
@@ -73,10 +82,91 @@ def bench_rrt(args: argparse.Namespace) -> dict:
     }
 
 
+def _ms(values: list[float]) -> dict[str, float]:
+    v = np.asarray(values) * 1e3
+    return {"median_ms": float(np.median(v)), "p99_ms": float(np.percentile(v, 99)), "max_ms": float(v.max())}
+
+
+def _drive(planner, scenario, frames: int) -> list[float]:
+    """Wall time of ``act`` on each of ``frames`` frames of a table sliding 1 px per frame."""
+    from cocarry.partners.protocol import observation
+
+    planner.reset(scenario.to_dict())
+    times, last = [], np.zeros(2)
+    x0, y0, th = scenario.table_init
+    for step in range(frames):
+        state = np.array([x0 + step, y0, th, 30.0, 0.0, 0.0])
+        start = time.perf_counter()
+        last = planner.act(observation(step / 30, step, state, last))
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def bench_vrnn(args: argparse.Namespace) -> dict:
+    import torch
+
+    from cocarry.models.checkpoint import load_model
+    from cocarry.models.motion import MotionModel
+    from cocarry.models.vrnn import VRNNConfig, VRNN
+    from cocarry.planners.vrnn_planner import PlannerConfig, VRNNPlanner, score_candidates
+    from cocarry.sim import geometry
+
+    scenario = get_map_set("train")[10]
+    torch.manual_seed(args.seed)
+    models = {1: load_model(), 3: MotionModel(VRNN(VRNNConfig(frame_skip=3)))}
+    out: dict[str, dict] = {}
+    for skip, model in models.items():
+        rng = np.random.default_rng(args.seed)
+        cycle = VRNNPlanner("robot", rng, PlannerConfig(realtime=False, plan_every=1), model=model)
+        _drive(cycle, scenario, 60)  # warm-up: compiled kernels, full history
+        times = _drive(cycle, scenario, args.frames)
+        state = cycle._state
+        c = cycle.config
+        rollout, scoring = [], []
+        packed = geometry.as_packed(scenario)
+        score_candidates(state.rollout(c.n_candidates, cycle.horizon, rng=rng), packed, c.collision_penalty, c.goal_bonus)
+        for _ in range(args.frames):
+            noise = model.noise(c.n_candidates, cycle.horizon, rng, correlation=c.noise_correlation)
+            start = time.perf_counter()
+            futures = state.rollout(c.n_candidates, cycle.horizon, noise=noise)
+            mid = time.perf_counter()
+            score_candidates(futures, packed, c.collision_penalty, c.goal_bonus)
+            rollout.append(mid - start)
+            scoring.append(time.perf_counter() - mid)
+        live = VRNNPlanner("robot", np.random.default_rng(args.seed), PlannerConfig(), model=model)
+        _drive(live, scenario, 60)
+        acts = _drive(live, scenario, args.frames)
+        out[f"skip{skip}"] = {
+            "horizon_steps": cycle.horizon,
+            "candidates": c.n_candidates,
+            "cycle": _ms(times),
+            "rollout": _ms(rollout),
+            "scoring": _ms(scoring),
+            "act_vrnn_partner": {**_ms(acts), "skipped_cycles": live.diagnostics.skipped,
+                                 "cycles": live.diagnostics.cycles},
+            "target_cycle_median_ms": 25.0 if skip == 1 else 10.0,
+            "meets_targets": bool(np.median(times) * 1e3 <= (25.0 if skip == 1 else 10.0)
+                                  and np.percentile(acts, 99) * 1e3 < 33.0),
+        }
+    return out
+
+
 # One entry per planner; a new planner's benchmark is one more function and one more entry.
 SECTIONS: dict[str, Callable[[argparse.Namespace], dict]] = {
     "rrt": bench_rrt,
+    "vrnn": bench_vrnn,
 }
+
+
+def _flat(section: dict) -> dict:
+    """One level of nesting spelled into the keys (``skip1.cycle``) for the readable print."""
+    out = {}
+    for key, value in section.items():
+        if isinstance(value, dict) and any(isinstance(v, dict) for v in value.values()):
+            out.update({f"{key}.{k}": v for k, v in value.items()})
+        else:
+            out[key] = value
+    return out
 
 
 def main() -> None:
@@ -85,6 +175,7 @@ def main() -> None:
     parser.add_argument("--only", choices=sorted(SECTIONS), help="run one section")
     parser.add_argument("--seconds", type=float, default=1.0, help="time per rate measurement")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--frames", type=int, default=300, help="frames timed per VRNN measurement")
     args = parser.parse_args()
     names = [args.only] if args.only else list(SECTIONS)
     results = {name: SECTIONS[name](args) for name in names}
@@ -94,7 +185,7 @@ def main() -> None:
         return
     for name in names:
         print(f"[{name}]")
-        for key, value in results[name].items():
+        for key, value in _flat(results[name]).items():
             if isinstance(value, dict):
                 value = ", ".join(f"{k} {v:.4f}" if v is not None else f"{k} -" for k, v in value.items())
             elif isinstance(value, float):

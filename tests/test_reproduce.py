@@ -1,4 +1,5 @@
-"""`cocarry reproduce --quick` end to end: every table of the report is filled."""
+"""`cocarry reproduce --quick` end to end: every table of the report is filled, and a second run
+with the same seed gives the same numbers."""
 
 import json
 
@@ -8,7 +9,7 @@ from cocarry.ui.cli import main
 
 
 @pytest.mark.slow
-def test_quick_reproduce_writes_a_complete_report(tmp_path, capsys):
+def test_quick_reproduce_writes_a_complete_report_and_repeats_itself(tmp_path, capsys):
     out = tmp_path / "repro"
     assert main(["reproduce", "--out", str(out), "--quick", "--workers", "2"]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
@@ -31,3 +32,20 @@ def test_quick_reproduce_writes_a_complete_report(tmp_path, capsys):
         assert (out / "figures" / fig).stat().st_size > 1000
     assert len(list((out / "figures").glob("episode_*.gif"))) == 2
     assert metrics["seed"] == 0 and metrics["versions"]["cocarry"]
+
+    # same seed, same numbers: every experiment rerun from scratch into a new directory (the
+    # dataset, whose determinism test_build checks, is shared to save time)
+    again = tmp_path / "again"
+    assert main(["reproduce", "--out", str(again), "--quick", "--workers", "1", "--data", str(out / "dataset")]) == 0
+    second = json.loads((again / "metrics.json").read_text())
+    for table in ("table1_plans", "table2_task", "table3_trajectories", "human_likeness"):
+        assert _without_timings(second[table]) == _without_timings(metrics[table]), table
+
+
+def _without_timings(tree):
+    """The tree with every ``wall_s`` entry (how long a part took) left out."""
+    if isinstance(tree, dict):
+        return {k: _without_timings(v) for k, v in tree.items() if k != "wall_s"}
+    if isinstance(tree, list):
+        return [_without_timings(v) for v in tree]
+    return tree

@@ -198,8 +198,39 @@ def test_shipped_checkpoint_gives_finite_diverse_samples():
     futures = model.rollout(hist, sc, 32, 90, rng=0)
     assert np.isfinite(futures).all()
     end = futures[:, -1, :2]
-    assert end.std(axis=0).max() > 2.0  # px: the samples differ
+    assert end.std(axis=0).max() > 0.3  # px: the model's own (independent) draws differ
     assert np.abs(end - hist[-1, :2]).max() < 400  # and stay plausible for 3 s
+    # the planner's draws (latents held with rho = 0.9) spread several px after 3 s
+    held = model.rollout(hist, sc, 32, 90, noise=model.noise(32, 90, rng=0, correlation=0.9))
+    assert np.isfinite(held).all() and held[:, -1, :2].std(axis=0).max() > 4.0
+    assert np.abs(held[:, -1, :2] - hist[-1, :2]).max() < 400
+
+
+def test_correlated_noise_is_standard_normal_with_the_asked_lag_one_correlation():
+    model = random_model()
+    iid = model.noise(4000, 40, rng=7)
+    assert np.array_equal(model.noise(4000, 40, rng=7, correlation=0.0), iid)  # rho = 0: the model's draws
+    ar = model.noise(4000, 40, rng=7, correlation=0.9)
+    assert np.array_equal(ar[:, 0], iid[:, 0])
+    assert ar.std() == pytest.approx(1.0, abs=0.02)
+    assert ar[:, -1].std() == pytest.approx(1.0, abs=0.03)  # no drift in scale along the horizon
+    lag1 = np.mean(ar[:, 1:] * ar[:, :-1])
+    assert lag1 == pytest.approx(0.9, abs=0.02)
+    assert np.allclose(model.noise(10, 5, rng=1, correlation=1.0), model.noise(10, 5, rng=1)[:, :1])  # held
+    with pytest.raises(ValueError, match="correlation"):
+        model.noise(3, 4, rng=0, correlation=1.5)
+
+
+def test_held_latents_spread_the_shipped_models_futures_wider():
+    model = load_model()
+    sc = Scenario(table_init=[240, 300, 3.14], goal=[960, 300], obstacles=[[600, 300]], obstacle_sizes=[[50, 50]])
+    hist = np.stack([np.linspace(240, 290, 31), np.full(31, 300.0), np.full(31, 3.14)], axis=1)
+
+    def spread(correlation: float) -> float:
+        futures = model.rollout(hist, sc, 64, 90, noise=model.noise(64, 90, rng=0, correlation=correlation))
+        return float(np.sqrt(futures[:, -1, :2].var(axis=0).sum()))
+
+    assert spread(0.9) > 2.0 * spread(0.0)
 
 
 def test_checkpoint_round_trip(tmp_path):

@@ -45,13 +45,26 @@ def test_scorer_rewards_reaching_the_goal_early():
     assert c.tolist() == [geometry.OBSTACLE, geometry.OBSTACLE] and s[1] > s[0]
 
 
+def test_clearance_margin_charges_steps_near_a_wall_linearly():
+    # theta = 0: the drawing's box reaches 29.5 px above the centre, so y = 39.5 leaves 10 px
+    # to the top wall; x = 200 is far from the obstacle and the other walls
+    near = np.tile([200.0, 39.5, 0.0], (20, 1))
+    clear = np.tile([200.0, 139.5, 0.0], (20, 1))  # 110 px from the wall: beyond the margin
+    futures = np.stack([near, clear])
+    plain, _ = score_candidates(futures, SC, 5.0, 5.0)
+    margin, _ = score_candidates(futures, SC, 5.0, 5.0, clearance_margin=40.0, clearance_penalty=2.0)
+    assert margin[0] == pytest.approx(plain[0] - 20 * 2.0 * (1 - 10 / 40))
+    assert margin[1] == pytest.approx(plain[1])
+
+
 def obs_at(step: int, pose, last=(0.0, 0.0)) -> dict:
     state = np.r_[pose, 0.0, 0.0, 0.0]
     return observation(step / 30, step, state, np.asarray(last))
 
 
 def test_plans_every_frame_offline_and_tracks_its_plan(random_model):
-    p = VRNNPlanner("robot", np.random.default_rng(0), PlannerConfig(realtime=False, n_candidates=8), model=random_model)
+    cfg = PlannerConfig(realtime=False, n_candidates=8, plan_every=1)
+    p = VRNNPlanner("robot", np.random.default_rng(0), cfg, model=random_model)
     p.reset(SC.to_dict())
     for t in range(5):
         a = p.act(obs_at(t, SC.table_init))
@@ -63,7 +76,7 @@ def test_plans_every_frame_offline_and_tracks_its_plan(random_model):
 
 
 def test_a_late_cycle_keeps_the_previous_plan(random_model):
-    cfg = PlannerConfig(realtime=True, budget_s=1e-6, n_candidates=8)  # any cycle is too slow
+    cfg = PlannerConfig(realtime=True, budget_s=1e-6, n_candidates=8, plan_every=1)  # any cycle is too slow
     p = VRNNPlanner("robot", np.random.default_rng(0), cfg, model=random_model)
     p.reset(SC.to_dict())
     p.act(obs_at(0, SC.table_init))  # the first plan is always made
@@ -102,3 +115,9 @@ def test_options_in_the_partner_spec():
         make_partner("idle?x=1", "robot", np.random.default_rng(0))
     with pytest.raises(ValueError, match="allocation"):
         PlannerConfig(allocation="both")
+    with pytest.raises(ValueError, match="noise_correlation"):
+        PlannerConfig(noise_correlation=1.2)
+    with pytest.raises(ValueError, match="clearance_margin"):
+        PlannerConfig(clearance_margin=-1.0)
+    planner = make_partner("vrnn-offline?noise_correlation=0.5&clearance_margin=20", "robot", np.random.default_rng(0))
+    assert planner.config.noise_correlation == 0.5 and planner.config.clearance_margin == 20.0

@@ -48,7 +48,7 @@ SPLITS = {"holdout": "test_holdout", "unseen": "unseen_map"}
 # Deterministic planner settings (see the module docstring).
 PLANNERS = {
     "Dec-RRT": "rrt?max_checks=2000&initial_max_checks=60000&budget=60&initial_budget=60&replan_every=5",
-    "VRNN": "vrnn-offline?plan_every=3",
+    "VRNN": "vrnn-offline",
 }
 
 

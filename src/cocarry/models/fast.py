@@ -1,23 +1,33 @@
 """Fast inference for planning: the VRNN's weights exported to float32 arrays and run by
 numba kernels -- the same maths as :meth:`VRNN.rollout` / :meth:`VRNN.encode` up to float32
-rounding (tested to agree within 1e-3 px over 90 steps).
+rounding (tested to agree within 2e-3 px over 90 steps; 3e-4 px in the benchmark, a few
+float32 steps at its ~1000 px coordinates).
 
 Rolling out 64 candidates for 90 steps in eager PyTorch is dominated by per-operation
 overhead (~45 small ops per step). The rewrite removes it:
 
-- every weight that multiplies the same vector is concatenated into one matrix, so a vector
-  costs one matmul whatever number of layers read it: the top GRU state feeds its own
-  hidden-to-hidden gates, the prior's first layer and the decoder's first layer (one matmul);
-  phi_z feeds the decoder and the first GRU layer (one matmul); a lower GRU layer's new state
-  feeds the next layer's input gates and its own next hidden gates (one matmul);
+- every weight that multiplies the same vector is concatenated into one matrix: the top GRU
+  state feeds its own hidden-to-hidden gates, the prior's first layer and the decoder's first
+  layer; phi_z feeds the decoder and the first GRU layer; a lower GRU layer's new state feeds
+  the next layer's input gates and its own next hidden gates. (Eager torch then needs one
+  matmul per vector; the kernel below runs the column blocks as separate products into
+  contiguous buffers, at no cost to the tiles);
 - the feature standardisation is folded into phi_x's first layer and the target
   de-standardisation into the decoder's output layer;
-- one compiled kernel runs the whole rollout: blocked matmuls, pose integration, ego features,
-  activations and GRU gates as fused loops, tanh/sigmoid as a vectorisable rational function;
+- one compiled kernel runs the whole rollout: pose integration, ego features, activations
+  and GRU gates as fused loops, tanh/sigmoid as a vectorisable rational function;
+- the matmuls, ~113k multiply-adds per candidate and step and nearly all of the work, are
+  register tiles written in LLVM IR (:func:`_matmul_vec`): 40-44 GFLOP/s on this model's wide
+  products against 24-29 for the loop-based kernel they replace, on a core whose ceiling is
+  ~46 (Zen 1: one 8-wide FMA per cycle). One thread's 64 x 90 rollout went from ~48 to ~34 ms;
 - the candidates are independent, so a rollout is split into chunks run on separate threads
-  (the kernel releases the GIL) with no synchronisation between steps.
+  (the kernel releases the GIL; the calling thread runs one chunk itself) with no
+  synchronisation between steps.
 
-``benchmarks/bench_model.py`` measures each of these steps.
+What is left per step (32 candidates, one core, ~190 us): the matmuls ~175 us (~85% of the
+ceiling), the GRU nonlinearities ~16 us (three rational functions of ~17 vector operations
+per element), the latent sample and the pose update ~3 us.
+``benchmarks/bench_model.py`` measures the steps.
 """
 
 from __future__ import annotations
@@ -30,6 +40,11 @@ from typing import NamedTuple
 import numba as nb
 import numpy as np
 import torch
+from llvmlite import ir
+from numba import types
+from numba.core import cgutils
+from numba.core.errors import TypingError
+from numba.extending import intrinsic, overload
 
 from .features import EGO_SCALE, TWO_PI
 from .vrnn import VRNN
@@ -68,14 +83,13 @@ class Weights(NamedTuple):
     wdo: np.ndarray  # (c, 4) decoder output, de-standardised to raw changes
     bdo: np.ndarray
     wq: np.ndarray  # (e, c + 3r) phi_z -> [decoder layer 1 | GRU layer 1 input gates]
-    bq: np.ndarray  # [decoder layer 1 bias | GRU layer 1 input-gate bias]
+    bq: np.ndarray  # [0 (the decoder's layer-1 bias is in btop) | GRU layer 1 input-gate bias]
     wgx: np.ndarray  # (e, 3r) phi_x -> GRU layer 1 input gates
     bg1: np.ndarray  # (3r,) GRU layer 1 input-gate bias (encoding)
     wmid: np.ndarray  # (max(L-1, 1), r, 6r) h_l -> [layer l+1 input gates | layer l hidden gates]
     bmid: np.ndarray  # (max(L-1, 1), 6r)
     wtop: np.ndarray  # (r, 3r + e + c) h_L -> [hidden gates | prior layer 1 | decoder layer 1]
-    # (the decoder's layer-1 bias is in bq, so btop's last c entries are 0)
-    btop: np.ndarray
+    btop: np.ndarray  # [hidden-gate bias | prior layer-1 bias | decoder layer-1 bias]
     we1: np.ndarray  # (e, c) phi_x -> encoder layer 1
     wtop_enc: np.ndarray  # (r, 3r + c) h_L -> [hidden gates | encoder layer 1]
     btop_enc: np.ndarray
@@ -118,12 +132,12 @@ def export_weights(net: VRNN) -> Weights:
             wd2=_t(net.dec[2].weight), bd2=_v(net.dec[2].bias),
             wdo=_t(wdo), bdo=_v(bdo),
             wq=_t(torch.cat([wd1[:, :e], wih1[:, e:]], 0)),
-            bq=_v(torch.cat([net.dec[0].bias, cells[0].bias_ih])),
+            bq=_v(torch.cat([torch.zeros_like(net.dec[0].bias), cells[0].bias_ih])),
             wgx=_t(wih1[:, :e]), bg1=_v(cells[0].bias_ih),
             wmid=np.ascontiguousarray(np.stack([_t(m) for m in mids])),
             bmid=np.ascontiguousarray(np.stack([_v(b) for b in bmids])),
             wtop=_t(torch.cat([top.weight_hh, net.prior[0].weight, wd1[:, e:]], 0)),
-            btop=_v(torch.cat([top.bias_hh, net.prior[0].bias, torch.zeros_like(net.dec[0].bias)])),
+            btop=_v(torch.cat([top.bias_hh, net.prior[0].bias, net.dec[0].bias])),
             we1=_t(we1[:, :e]),
             wtop_enc=_t(torch.cat([top.weight_hh, we1[:, e:]], 0)),
             btop_enc=_v(torch.cat([top.bias_hh, net.enc[0].bias])),
@@ -136,13 +150,149 @@ def export_weights(net: VRNN) -> Weights:
 
 # ----------------------------------------------------------------------------- kernels
 #
-# Hand-written kernels instead of BLAS: at these sizes (32 x 128 x 128) a register-blocked
-# loop runs at the speed of MKL's sgemm, has no call overhead, and -- unlike OpenBLAS called
-# from numba's worker threads -- does not fight the threads for the cores.
-# error_model="numpy" drops Python's zero-division checks, which otherwise keep LLVM from
-# vectorising any loop that divides.
+# Hand-written kernels instead of BLAS: at these sizes (32 rows x 64 x 192) a call into BLAS costs
+# about as much as the product, and OpenBLAS called from numba's worker threads fights them for
+# the cores. error_model="numpy" drops Python's zero-division checks, which otherwise keep LLVM
+# from vectorising any loop that divides.
 
 _JIT = dict(cache=True, nogil=True, fastmath=True, error_model="numpy")
+_ZERO = np.float32(0.0)
+
+# --- the matmul micro-kernel
+#
+# LLVM does not keep a tile of outputs in registers across a loop over k when the tile lives in
+# an array: it cannot prove that the weight loads do not alias the output stores, so it
+# reloads and stores the outputs every k-step, and with 2 rows x 4 k per pass the loop-based
+# kernel this replaces reached 24-29 GFLOP/s (4 rows x 4 k: 23-36, by shape). Written in
+# numba, scalar accumulators were vectorised along k instead (gathers, 4-8 GFLOP/s). The tile
+# is therefore written in LLVM IR: e.g. 4 rows x 16 columns of outputs as eight 8-float vectors
+# in registers; per k it loads 16 weights (two vectors), broadcasts 4 inputs and issues 8
+# vector FMAs (vfmadd231ps ymm), and it stores the tile once. Measured here, one core, 32 rows:
+# 42-44 GFLOP/s on 64 x 64, 64 x 128, 64 x 192 and 128 x 128 weights, 30-33 on the narrow ones
+# (12 or 4 columns, 6 or 8 inputs), against a ceiling of ~46.
+
+_F32 = ir.FloatType()
+
+
+def _address(builder, arr, ndim, row, col):
+    """The address (an integer) of arr[row, col], byte strides; a 1-d arr is one row repeated."""
+    strides = cgutils.unpack_tuple(builder, arr.strides, ndim)
+    offset = builder.mul(col, strides[-1])
+    if ndim == 2:
+        offset = builder.add(offset, builder.mul(row, strides[0]))
+    return builder.add(builder.ptrtoint(arr.data, cgutils.intp_t), offset)
+
+
+def _emit_tile(builder, arrays, ndims, i, j, rows, width, k_dim, relu):
+    """IR for out[i:i+rows, j:j+width] = init[i:i+rows, j:j+width] + a[i:i+rows] @ w[:, j:j+width],
+    ReLU'd if ``relu`` (an i1); ``arrays`` = (a, w, init, out), width 16, 8 or 4."""
+    a, w, init, out = arrays
+    lanes = min(width, 8)
+    vec = ir.VectorType(_F32, lanes)
+    vptr, fptr = vec.as_pointer(), _F32.as_pointer()
+    fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec] * 3), f"llvm.fma.v{lanes}f32")
+    cols = [builder.add(j, cgutils.intp_t(v * lanes)) for v in range(width // lanes)]
+    rws = [builder.add(i, cgutils.intp_t(r)) for r in range(rows)]
+    acc = [[cgutils.alloca_once(builder, vec) for _ in cols] for _ in rws]  # promoted to registers
+    for r, row in enumerate(rws):
+        for v, col in enumerate(cols):
+            builder.store(builder.load(builder.inttoptr(_address(builder, init, ndims[2], row, col), vptr), align=4),
+                          acc[r][v])
+    undef = ir.Constant(vec, ir.Undefined)
+    splat = ir.Constant(ir.VectorType(ir.IntType(32), lanes), [0] * lanes)
+    with cgutils.for_range(builder, k_dim) as loop:
+        wk = [builder.load(builder.inttoptr(_address(builder, w, 2, loop.index, col), vptr), align=4) for col in cols]
+        for r, row in enumerate(rws):
+            x = builder.load(builder.inttoptr(_address(builder, a, 2, row, loop.index), fptr))
+            xs = builder.shuffle_vector(builder.insert_element(undef, x, ir.IntType(32)(0)), undef, splat)
+            for v, wv in enumerate(wk):
+                builder.store(builder.call(fma, [xs, wv, builder.load(acc[r][v])]), acc[r][v])
+    zero = ir.Constant(vec, [0.0] * lanes)
+    for r, row in enumerate(rws):
+        for v, col in enumerate(cols):
+            y = builder.load(acc[r][v])
+            y = builder.select(relu, builder.select(builder.fcmp_ordered(">", y, zero), y, zero), y)
+            builder.store(y, builder.inttoptr(_address(builder, out, 2, row, col), vptr), align=4)
+
+
+# rows per tile by tile width: a 16-wide tile holds 8 accumulators in 4 rows; the narrow ones
+# take 8 rows, so that enough independent FMA chains hide the FMA latency (4 rows: the
+# 12-column product 26% and the 4-column one 70% slower). 24-wide tiles (12 accumulators,
+# all 16 ymm registers in use) ran 1-3% faster alone but no faster in the rollout.
+_TILE_ROWS = {16: 4, 8: 8, 4: 8}
+
+
+def _emit_strip(builder, arrays, ndims, n, j, width, k_dim, relu):
+    """IR for the columns j:j+width of all n rows: tiles of _TILE_ROWS[width] rows, then the
+    rows left over one at a time."""
+    rows = _TILE_ROWS[width]
+    n_full = builder.sub(n, builder.srem(n, cgutils.intp_t(rows)))
+    with cgutils.for_range_slice(builder, cgutils.intp_t(0), n_full, cgutils.intp_t(rows)) as (i, _):
+        _emit_tile(builder, arrays, ndims, i, j, rows, width, k_dim, relu)
+    with cgutils.for_range_slice(builder, n_full, n, cgutils.intp_t(1)) as (i, _):
+        _emit_tile(builder, arrays, ndims, i, j, 1, width, k_dim, relu)
+
+
+@intrinsic
+def _matmul_vec(typingctx, a, w, init, out, relu):
+    """out[:, :m4] = init + a @ w (m4: the columns rounded down to a multiple of 4) by strips
+    of 16 columns, then at most one of 8 and one of 4; each strip's weights stay in L1 while
+    its rows pass (in the rollout ~0.5% faster than row blocks that sweep all the columns).
+    The caller checks shapes and unit column strides: there are no bounds checks."""
+    for arg in (a, w, init, out):
+        if not isinstance(arg, types.Array) or arg.dtype != types.float32:
+            raise TypingError(f"matmul: float32 arrays expected, got {arg}")
+    sig = types.void(a, w, init, out, types.boolean)
+
+    def codegen(context, builder, signature, args):
+        arrays = [context.make_array(t)(context, builder, v) for t, v in zip(signature.args[:4], args[:4])]
+        ndims = [t.ndim for t in signature.args[:4]]
+        k_dim = cgutils.unpack_tuple(builder, arrays[0].shape, 2)[1]
+        n, m = cgutils.unpack_tuple(builder, arrays[3].shape, 2)
+        j = builder.and_(m, cgutils.intp_t(-16))
+        with cgutils.for_range_slice(builder, cgutils.intp_t(0), j, cgutils.intp_t(16)) as (j16, _):
+            _emit_strip(builder, arrays, ndims, n, j16, 16, k_dim, args[4])
+        for width in (8, 4):
+            fits = builder.icmp_signed(">=", builder.sub(m, j), cgutils.intp_t(width))
+            with builder.if_then(fits):
+                _emit_strip(builder, arrays, ndims, n, j, width, k_dim, args[4])
+            j = builder.select(fits, builder.add(j, cgutils.intp_t(width)), j)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+def _init_at(init, i, j):
+    """init[j] for a bias vector, init[i, j] for a matrix (numba overload below)."""
+
+
+@overload(_init_at, jit_options=_JIT)
+def _init_at_impl(init, i, j):
+    if init.ndim == 1:
+        return lambda init, i, j: init[j]
+    return lambda init, i, j: init[i, j]
+
+
+@nb.njit(**_JIT)
+def _matmul(a, w, init, out, relu):
+    """out = init + a @ w (optionally ReLU'd); init is a bias (m,) or a matrix (n, m), which
+    may be out itself (accumulate). a, w and out may be views with unit column strides."""
+    n, m = out.shape
+    if (a.shape[0] != n or w.shape[0] != a.shape[1] or w.shape[1] != m or init.shape[-1] != m
+            or (init.ndim == 2 and init.shape[0] != n)):
+        raise ValueError("matmul: shapes do not match")
+    if w.strides[1] != 4 or out.strides[1] != 4 or init.strides[-1] != 4:
+        raise ValueError("matmul: w, init and out need unit column strides")
+    _matmul_vec(a, w, init, out, relu)
+    for j in range(m - m % 4, m):  # columns beyond the vector tiles
+        for i in range(n):
+            s = _init_at(init, i, j)
+            for k in range(a.shape[1]):
+                s += a[i, k] * w[k, j]
+            out[i, j] = max(s, _ZERO) if relu else s
+
+
+# --- element-wise
 
 # tanh(x) ~ x P(x^2) / Q(x^2) on [-9, 9] (clamped outside, where tanh is 1 in float32): a
 # rational fit (Sanathanan-Koerner iteration) with a float32 error below 4e-7. LLVM does not
@@ -153,15 +303,16 @@ _TQ = tuple(np.float32(v) for v in (1.0, 4.64183956e-01, 2.45000403e-02, 2.54819
 _TLIM = np.float32(9.0)
 _HALF = np.float32(0.5)
 _ONE = np.float32(1.0)
-_ZERO = np.float32(0.0)
 
 
 @nb.njit(**_JIT)
 def _tanh(x):
-    x = _TLIM if x > _TLIM else (-_TLIM if x < -_TLIM else x)
-    x2 = x * x
-    p = _TP[0] + x2 * (_TP[1] + x2 * (_TP[2] + x2 * (_TP[3] + x2 * (_TP[4] + x2 * (_TP[5] + x2 * _TP[6])))))
-    q = _TQ[0] + x2 * (_TQ[1] + x2 * (_TQ[2] + x2 * _TQ[3]))
+    x = max(min(x, _TLIM), -_TLIM)  # vminps / vmaxps; a conditional clamp became blends (~10% slower)
+    u = x * x
+    u2 = u * u
+    # Estrin's scheme: a shorter dependency chain than Horner's (~4% faster in the GRU)
+    p = (_TP[0] + _TP[1] * u) + u2 * ((_TP[2] + _TP[3] * u) + u2 * ((_TP[4] + _TP[5] * u) + u2 * _TP[6]))
+    q = (_TQ[0] + _TQ[1] * u) + u2 * (_TQ[2] + _TQ[3] * u)
     return x * p / q
 
 
@@ -171,55 +322,9 @@ def _sigmoid(x):
 
 
 @nb.njit(**_JIT)
-def _row(a, i, w, b, o0, relu):
-    """o0 = a[i] @ w + b for a single row (an odd batch's last one)."""
-    for j in range(w.shape[1]):
-        o0[j] = b[j]
-    for k in range(a.shape[1]):
-        a0, w0 = a[i, k], w[k]
-        for j in range(w.shape[1]):
-            o0[j] += a0 * w0[j]
-    if relu:
-        for j in range(w.shape[1]):
-            o0[j] = max(o0[j], _ZERO)
-
-
-@nb.njit(**_JIT)
-def _matmul(a, w, b, out, relu):
-    """out = a @ w + b (optionally ReLU'd): rows in pairs, inner products in steps of four,
-    so each loaded weight row serves two outputs and each output row is updated once per
-    four products."""
-    n, k_dim = a.shape
-    m = w.shape[1]
-    k4 = k_dim - k_dim % 4
-    for i in range(0, n - 1, 2):
-        o0, o1 = out[i], out[i + 1]
-        for j in range(m):
-            o0[j] = b[j]
-            o1[j] = b[j]
-        for k in range(0, k4, 4):
-            a0, a1, a2, a3 = a[i, k], a[i, k + 1], a[i, k + 2], a[i, k + 3]
-            c0, c1, c2, c3 = a[i + 1, k], a[i + 1, k + 1], a[i + 1, k + 2], a[i + 1, k + 3]
-            w0, w1, w2, w3 = w[k], w[k + 1], w[k + 2], w[k + 3]
-            for j in range(m):
-                o0[j] += a0 * w0[j] + a1 * w1[j] + a2 * w2[j] + a3 * w3[j]
-                o1[j] += c0 * w0[j] + c1 * w1[j] + c2 * w2[j] + c3 * w3[j]
-        for k in range(k4, k_dim):
-            a0, c0, w0 = a[i, k], a[i + 1, k], w[k]
-            for j in range(m):
-                o0[j] += a0 * w0[j]
-                o1[j] += c0 * w0[j]
-        if relu:
-            for j in range(m):
-                o0[j] = max(o0[j], _ZERO)
-                o1[j] = max(o1[j], _ZERO)
-    if n % 2:
-        _row(a, n - 1, w, b, out[n - 1], relu)
-
-
-@nb.njit(**_JIT)
-def _gru(gi, gh, h, r):
+def _gru(gi, gh, h):
     """h <- GRU(h) given input gates gi and hidden gates gh (biases included), (B, 3r)."""
+    r = h.shape[1]
     for i in range(h.shape[0]):
         gi_i, gh_i, h_i = gi[i], gh[i], h[i]
         for j in range(r):
@@ -249,30 +354,35 @@ def _ego_features(x, y, c, s, goal, obstacles, xr):
 
 
 @nb.njit(**_JIT)
-def _gru_stack(gi, gh, h, mid, wmid, bmid, top, wtop, btop, r):
-    """Update every GRU layer from the first layer's input gates gi, then refresh the
-    hidden gates gh and the top layer's fused products ``top`` for the next step."""
+def _gru_stack(gi, gh, h, wmid, bmid):
+    """Update every GRU layer l from its input gates gi[l] and hidden gates gh[l] (L, B, 3r);
+    a lower layer's new state then gives the next layer's input gates and its own next hidden
+    gates. The top layer's next hidden gates are the caller's (:func:`_top_products`): they
+    share the matmul input with the prior and decoder, or the encoder."""
     n_layers = h.shape[0]
     for l in range(n_layers):
-        _gru(gi, gh[l], h[l], r)
+        _gru(gi[l], gh[l], h[l])
         if l < n_layers - 1:
-            _matmul(h[l], wmid[l], bmid[l], mid, False)
-            gi[:] = mid[:, : 3 * r]
-            gh[l] = mid[:, 3 * r:]
-        else:
-            _matmul(h[l], wtop, btop, top, False)
-            gh[l] = top[:, : 3 * r]
+            _mid_products(h, gi, gh, wmid, bmid, l)
 
 
 @nb.njit(**_JIT)
-def _init_gates(h, gh, mid, wmid, bmid, top, wtop, btop, r):
-    """The hidden gates gh and the top products for given states h (L, B, r)."""
-    n_layers = h.shape[0]
-    for l in range(n_layers - 1):
-        _matmul(h[l], wmid[l], bmid[l], mid, False)
-        gh[l] = mid[:, 3 * r:]
-    _matmul(h[n_layers - 1], wtop, btop, top, False)
-    gh[n_layers - 1] = top[:, : 3 * r]
+def _mid_products(h, gi, gh, wmid, bmid, l):
+    """From h[l]: the input gates of layer l + 1 and the hidden gates of layer l."""
+    g = gi.shape[2]
+    _matmul(h[l], wmid[l][:, :g], bmid[l][:g], gi[l + 1], False)
+    _matmul(h[l], wmid[l][:, g:], bmid[l][g:], gh[l], False)
+
+
+@nb.njit(**_JIT)
+def _top_products(h_top, wtop, btop, gh_top, first, rest):
+    """From the top state: its hidden gates, then ``first`` (ReLU'd: the prior's layer 1)
+    and ``rest`` (pre-activation: the decoder's or encoder's layer-1 share) -- a zero-width
+    ``first`` for the encoder."""
+    g, e = gh_top.shape[1], first.shape[1]
+    _matmul(h_top, wtop[:, :g], btop[:g], gh_top, False)
+    _matmul(h_top, wtop[:, g:g + e], btop[g:g + e], first, True)
+    _matmul(h_top, wtop[:, g + e:], btop[g + e:], rest, False)
 
 
 @nb.njit(**_JIT)
@@ -289,28 +399,30 @@ def _rollout_chunk(w, h0, state0, goal, obstacles, noise, out):
     e, c = wp2.shape[0], wd2.shape[0]
     f32 = np.float32
     h = np.empty((n_layers, n_b, r), f32)
-    for l in range(n_layers):
-        for i in range(n_b):
-            h[l, i] = h0[l]
+    gi = np.empty((n_layers, n_b, 3 * r), f32)
     gh = np.empty((n_layers, n_b, 3 * r), f32)
-    mid = np.empty((n_b, 6 * r), f32)
-    top = np.empty((n_b, 3 * r + e + c), f32)
-    _init_gates(h, gh, mid, wmid, bmid, top, wtop, btop, r)
-    zero = np.zeros(3 * r, f32)
     a1 = np.empty((n_b, e), f32)
+    dh = np.empty((n_b, c), f32)  # the top state's share of the decoder's layer 1, with its bias
+    # every candidate starts from h0: its products for the first row, then copied
+    for l in range(n_layers - 1):
+        _matmul(h0[l:l + 1], wmid[l][:, 3 * r:], bmid[l][3 * r:], gh[l, :1], False)
+    _top_products(h0[n_layers - 1:], wtop, btop, gh[n_layers - 1, :1], a1[:1], dh[:1])
+    for i in range(n_b):
+        h[:, i] = h0
+        gh[:, i] = gh[:, 0]
+        a1[i] = a1[0]
+        dh[i] = dh[0]
     a2 = np.empty((n_b, e), f32)
     ml = np.empty((n_b, 2 * n_z), f32)
     zz = np.empty((n_b, n_z), f32)
     b1 = np.empty((n_b, e), f32)
     pz = np.empty((n_b, e), f32)
-    q = np.empty((n_b, c + 3 * r), f32)
     d1 = np.empty((n_b, c), f32)
     d2 = np.empty((n_b, c), f32)
     ch = np.empty((n_b, 4), f32)
     xr = np.empty((n_b, 8), f32)
     c1 = np.empty((n_b, e), f32)
     px = np.empty((n_b, e), f32)
-    gi = np.empty((n_b, 3 * r), f32)
     pose = np.empty((n_b, 4))
     last = np.empty((n_b, 4), f32)
     for i in range(n_b):
@@ -318,21 +430,15 @@ def _rollout_chunk(w, h0, state0, goal, obstacles, noise, out):
         last[i] = state0[4:8]
     for t in range(n_t):
         # prior -> latent sample -> phi_z
-        for i in range(n_b):
-            for j in range(e):
-                a1[i, j] = max(top[i, 3 * r + j], _ZERO)
         _matmul(a1, wp2, bp2, a2, True)
         _matmul(a2, wph, bph, ml, False)
         for i in range(n_b):
             for j in range(n_z):
-                zz[i, j] = ml[i, j] + math.exp(0.5 * ml[i, n_z + j]) * noise[i, t, j]
+                zz[i, j] = ml[i, j] + math.exp(_HALF * ml[i, n_z + j]) * noise[i, t, j]  # expf, as torch
         _matmul(zz, wz1, bz1, b1, True)
         _matmul(b1, wz2, bz2, pz, True)
         # decoder: change of pose; integrate; features of the new pose
-        _matmul(pz, wq, bq, q, False)
-        for i in range(n_b):
-            for j in range(c):
-                d1[i, j] = max(q[i, j] + top[i, 3 * r + e + j], _ZERO)
+        _matmul(pz, wq[:, :c], dh, d1, True)
         _matmul(d1, wd2, bd2, d2, True)
         _matmul(d2, wdo, bdo, ch, False)
         for i in range(n_b):
@@ -349,11 +455,10 @@ def _rollout_chunk(w, h0, state0, goal, obstacles, noise, out):
         # phi_x -> recurrence
         _matmul(xr, wx1, bx1, c1, True)
         _matmul(c1, wx2, bx2, px, True)
-        _matmul(px, wgx, zero, gi, False)
-        for i in range(n_b):
-            for j in range(3 * r):
-                gi[i, j] += q[i, c + j]
-        _gru_stack(gi, gh, h, mid, wmid, bmid, top, wtop, btop, r)
+        _matmul(pz, wq[:, c:], bq[c:], gi[0], False)
+        _matmul(px, wgx, gi[0], gi[0], False)
+        _gru_stack(gi, gh, h, wmid, bmid)
+        _top_products(h[n_layers - 1], wtop, btop, gh[n_layers - 1], a1, dh)
 
 
 @nb.njit(**_JIT)
@@ -366,11 +471,13 @@ def _encode(w, h, x):
     n_layers, n_b, r = h.shape
     e, c = wx2.shape[0], we2.shape[0]
     f32 = np.float32
+    gi = np.empty((n_layers, n_b, 3 * r), f32)
     gh = np.empty((n_layers, n_b, 3 * r), f32)
-    mid = np.empty((n_b, 6 * r), f32)
-    top = np.empty((n_b, 3 * r + c), f32)
-    _init_gates(h, gh, mid, wmid, bmid, top, wtop_enc, btop_enc, r)
-    zero = np.zeros(max(c, 3 * r), f32)
+    for l in range(n_layers - 1):
+        _mid_products(h, gi, gh, wmid, bmid, l)
+    none = np.empty((n_b, 0), f32)
+    eh = np.empty((n_b, c), f32)  # the top state's share of the encoder's layer 1, with its bias
+    _top_products(h[n_layers - 1], wtop_enc, btop_enc, gh[n_layers - 1], none, eh)
     xt = np.empty((n_b, 8), f32)
     c1 = np.empty((n_b, e), f32)
     px = np.empty((n_b, e), f32)
@@ -379,26 +486,19 @@ def _encode(w, h, x):
     mu = np.empty((n_b, wem.shape[1]), f32)
     b1 = np.empty((n_b, e), f32)
     pz = np.empty((n_b, e), f32)
-    gi = np.empty((n_b, 3 * r), f32)
-    gz = np.empty((n_b, 3 * r), f32)
     for t in range(x.shape[1]):
         xt[:] = x[:, t]
         _matmul(xt, wx1, bx1, c1, True)
         _matmul(c1, wx2, bx2, px, True)
-        _matmul(px, we1, zero[:c], e1, False)
-        for i in range(n_b):
-            for j in range(c):
-                e1[i, j] = max(e1[i, j] + top[i, 3 * r + j], _ZERO)
+        _matmul(px, we1, eh, e1, True)
         _matmul(e1, we2, be2, e2, True)
         _matmul(e2, wem, bem, mu, False)
         _matmul(mu, wz1, bz1, b1, True)
         _matmul(b1, wz2, bz2, pz, True)
-        _matmul(px, wgx, bg1, gi, False)
-        _matmul(pz, wzg, zero[: 3 * r], gz, False)
-        for i in range(n_b):
-            for j in range(3 * r):
-                gi[i, j] += gz[i, j]
-        _gru_stack(gi, gh, h, mid, wmid, bmid, top, wtop_enc, btop_enc, r)
+        _matmul(px, wgx, bg1, gi[0], False)
+        _matmul(pz, wzg, gi[0], gi[0], False)
+        _gru_stack(gi, gh, h, wmid, bmid)
+        _top_products(h[n_layers - 1], wtop_enc, btop_enc, gh[n_layers - 1], none, eh)
 
 
 # ----------------------------------------------------------------------------- engine
@@ -455,7 +555,9 @@ class FastVRNN:
         w, h0, state0, goal, obstacles = args[:5]
         bounds = [(k * n // chunks, (k + 1) * n // chunks) for k in range(chunks)]
         jobs = [_pool().submit(_rollout_chunk, w, h0, state0, goal, obstacles, noise[lo:hi], out[lo:hi])
-                for lo, hi in bounds]
+                for lo, hi in bounds[1:]]
+        lo, hi = bounds[0]  # the calling thread takes a chunk: one hand-off fewer
+        _rollout_chunk(w, h0, state0, goal, obstacles, noise[lo:hi], out[lo:hi])
         for job in jobs:
             job.result()
         return out

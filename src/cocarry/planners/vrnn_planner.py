@@ -4,7 +4,11 @@ Every ``plan_every`` frames the planner
 
 1. keeps the last H model steps of table motion encoded (:class:`~cocarry.models.motion.
    IncrementalState`, one recurrent step per frame, never re-encoded from scratch),
-2. samples ``n_candidates`` futures of ``horizon_s`` seconds in one batched rollout,
+2. samples ``n_candidates`` futures of ``horizon_s`` seconds in one batched rollout; each
+   candidate's latent draws are correlated along its horizon (``noise_correlation``, AR(1)
+   rho = 0.9, see :meth:`~cocarry.models.motion.MotionModel.noise`), so a candidate keeps one
+   "intent" for a while instead of averaging independent draws away: the candidates then
+   spread over the ways the team might go, not around one mean path (measured below),
 3. scores all of them in one vectorised pass: the environment's shaped reward summed along
    each future, minus ``collision_penalty`` for every step from the first one at which the
    table would touch an obstacle or a wall, plus ``goal_bonus`` for every step from the first
@@ -14,6 +18,18 @@ Every ``plan_every`` frames the planner
    through the proportional controller to a team wrench, and the robot's share is the
    grasp-matrix allocation after subtracting the partner's force, sensed or estimated
    (:mod:`cocarry.planners.control`).
+
+Why correlated draws. With the model's own independent draws the 64 futures of the shipped
+model end within about 10 px of each other after 3 s; when that bundle heads for an obstacle
+there is nothing else to choose. With rho = 0.9 they spread about 4x wider, and the best of them
+lies closer to what the team really did. Against simulated people (sim-human, seed 0) on the
+dataset's 15 unseen-map scenarios success went from 10/15 to 15/15; on 40 sampled unseen
+configurations (seed 1) it is 36/40.
+
+Why replan every third frame. Replanning at every frame picks a fresh best among fresh
+random candidates 30 times a second, so the plan the robot tracks keeps switching between ways
+round an obstacle while its partner commits to one. On the 40 unseen configurations above,
+planning every frame succeeded 30/40, every third frame 36/40.
 
 Real time. With ``realtime=True`` (the ``vrnn`` partner) ``act`` never starts a planning cycle
 that its measured cost says would end past ``budget_s`` (one 30 Hz frame by default) after
@@ -62,10 +78,13 @@ class PlannerConfig:
     n_candidates: int = 64
     horizon_s: float = 3.0
     temperature: float = 1.0  # scale of the prior's noise: > 1 spreads the candidates wider
+    noise_correlation: float = 0.9  # AR(1) rho of each candidate's latent draws along the horizon
     lookahead_s: float = 1.5
-    plan_every: int = 1
+    plan_every: int = 3  # frames between planning cycles (tracking the plan in between)
     collision_penalty: float = 5.0
     goal_bonus: float = 5.0
+    clearance_margin: float = 0.0  # px; steps closer than this to an obstacle or wall are penalised
+    clearance_penalty: float = 1.0  # per step at contact (linear down to 0 at the margin)
     budget_s: float = FRAME
     realtime: bool = True
     allocation: str = "end"  # "end": own end only; "team": co-planning share
@@ -79,19 +98,35 @@ class PlannerConfig:
             raise ValueError(f"n_candidates and plan_every must be >= 1, got {self.n_candidates}, {self.plan_every}")
         if not (self.horizon_s > 0 and self.lookahead_s >= 0 and self.budget_s > 0 and self.temperature > 0):
             raise ValueError("horizon_s, budget_s and temperature must be > 0 and lookahead_s >= 0")
+        if not 0.0 <= self.noise_correlation <= 1.0:
+            raise ValueError(f"noise_correlation must be in [0, 1], got {self.noise_correlation!r}")
+        if self.clearance_margin < 0 or self.clearance_penalty < 0:
+            raise ValueError(f"clearance_margin and clearance_penalty must be >= 0, got "
+                             f"{self.clearance_margin!r}, {self.clearance_penalty!r}")
         if self.allocation not in ("end", "team"):
             raise ValueError(f"allocation must be 'end' or 'team', got {self.allocation!r}")
 
 
 def score_candidates(
-    futures: np.ndarray, scenario: Scenario | geometry.PackedScenes, collision_penalty: float, goal_bonus: float
+    futures: np.ndarray, scenario: Scenario | geometry.PackedScenes, collision_penalty: float, goal_bonus: float,
+    clearance_margin: float = 0.0, clearance_penalty: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Scores (N,) of N futures (N, T, 3) and each future's outcome code at its end of
-    episode (NONE if it neither collides nor reaches the goal)."""
+    episode (NONE if it neither collides nor reaches the goal).
+
+    With ``clearance_margin`` > 0, every live step whose footprint comes closer than that many
+    px to an obstacle or wall costs up to ``clearance_penalty`` (linearly: the full amount at
+    contact, nothing at the margin). The partner never follows a plan exactly; a plan that
+    grazes an obstacle leaves no room for its deviations."""
     n, t = futures.shape[:2]
     flat = futures.reshape(n * t, -1)
-    reward = geometry.shaped_reward(flat, scenario).reshape(n, t)
-    code = geometry.classify(flat, scenario).reshape(n, t)
+    # serial kernels: OpenMP threads left spinning by a parallel call would slow the next
+    # rollout's threads by a quarter (24.6 against 18.2 ms for 64 x 90 on 2 cores)
+    reward = geometry.shaped_reward(flat, scenario, parallel=False).reshape(n, t)
+    if clearance_margin > 0.0 and clearance_penalty > 0.0:
+        gap = geometry.clearance(flat, scenario, parallel=False).reshape(n, t)
+        reward -= clearance_penalty * np.clip(1.0 - gap / clearance_margin, 0.0, 1.0)
+    code = geometry.classify(flat, scenario, parallel=False).reshape(n, t)
     ended = code != geometry.NONE
     first = np.where(ended.any(axis=1), ended.argmax(axis=1), t)
     steps = np.arange(t)
@@ -185,9 +220,11 @@ class VRNNPlanner:
     def _plan_cycle(self, frame: int) -> None:
         start = time.perf_counter()
         c = self.config
-        noise = self.model.noise(c.n_candidates, self.horizon, self.rng) * np.float32(c.temperature)
+        noise = self.model.noise(c.n_candidates, self.horizon, self.rng, correlation=c.noise_correlation)
+        noise *= np.float32(c.temperature)
         futures = self._state.rollout(c.n_candidates, self.horizon, noise=noise)
-        scores, _ = score_candidates(futures, self._packed, c.collision_penalty, c.goal_bonus)
+        scores, _ = score_candidates(futures, self._packed, c.collision_penalty, c.goal_bonus,
+                                     c.clearance_margin, c.clearance_penalty)
         best = int(np.argmax(scores))
         self._plan, self._plan_frame = futures[best], frame
         took = time.perf_counter() - start

@@ -315,8 +315,10 @@ def compile_twice(fn):
     twin.__qualname__ = fn.__qualname__ + "_threaded"
     threaded = nb.njit(cache=True, parallel=True)(twin)
 
-    def run(*args):
-        return (threaded if args[0].shape[0] >= PARALLEL_MIN_ROWS else serial)(*args)
+    def run(*args, parallel=None):
+        if parallel is None:
+            parallel = args[0].shape[0] >= PARALLEL_MIN_ROWS
+        return (threaded if parallel else serial)(*args)
 
     run.serial, run.threaded = serial, threaded
     return run
@@ -345,38 +347,49 @@ def _prepare(poses, scene, scene_index, cols):
 
 
 def classify(
-    poses: np.ndarray, scene: Scenario | PackedScenes, scene_index: np.ndarray | None = None
+    poses: np.ndarray, scene: Scenario | PackedScenes, scene_index: np.ndarray | None = None,
+    parallel: bool | None = None,
 ) -> np.ndarray:
-    """Outcome code (NONE/SUCCESS/OBSTACLE/WALL, int8) for each pose row [x, y, theta]."""
+    """Outcome code (NONE/SUCCESS/OBSTACLE/WALL, int8) for each pose row [x, y, theta].
+
+    ``parallel`` (here and below): numba threads or not; None decides by size
+    (``PARALLEL_MIN_ROWS``). Numba's OpenMP threads keep spinning for a while after a parallel
+    call and slow whatever the program runs next on the same cores, so a caller that
+    interleaves small batches with other multi-threaded work (the VRNN planner) asks for
+    ``parallel=False``."""
     p, sc, idx = _prepare(poses, scene, scene_index, 3)
     out = np.empty(p.shape[0], dtype=np.int8)
-    _classify_kernel(p, idx, sc.goals, sc.goal_polys, sc.obstacle_rects, sc.obstacle_polys, sc.n_obstacles, sc.window, out)
+    _classify_kernel(p, idx, sc.goals, sc.goal_polys, sc.obstacle_rects, sc.obstacle_polys, sc.n_obstacles, sc.window,
+                     out, parallel=parallel)
     return out
 
 
 def distances(
-    poses: np.ndarray, scene: Scenario | PackedScenes, scene_index: np.ndarray | None = None
+    poses: np.ndarray, scene: Scenario | PackedScenes, scene_index: np.ndarray | None = None,
+    parallel: bool | None = None,
 ) -> np.ndarray:
     """(N, 2): distance from the footprint to the nearest obstacle (0 when touching, inf when
     the scene has none) and the signed wall margin of the drawing's box (< 0 when outside)."""
     p, sc, idx = _prepare(poses, scene, scene_index, 3)
     out = np.empty((p.shape[0], 2))
-    _clearance_kernel(p, idx, sc.obstacle_rects, sc.obstacle_polys, sc.n_obstacles, sc.window, out)
+    _clearance_kernel(p, idx, sc.obstacle_rects, sc.obstacle_polys, sc.n_obstacles, sc.window, out, parallel=parallel)
     return out
 
 
 def clearance(
-    poses: np.ndarray, scene: Scenario | PackedScenes, scene_index: np.ndarray | None = None
+    poses: np.ndarray, scene: Scenario | PackedScenes, scene_index: np.ndarray | None = None,
+    parallel: bool | None = None,
 ) -> np.ndarray:
     """Distance (px, >= 0) to the nearest obstacle or wall; 0 means touching or outside."""
-    return np.maximum(distances(poses, scene, scene_index).min(axis=1), 0.0)
+    return np.maximum(distances(poses, scene, scene_index, parallel).min(axis=1), 0.0)
 
 
 def shaped_reward(
-    points: np.ndarray, scene: Scenario | PackedScenes, scene_index: np.ndarray | None = None
+    points: np.ndarray, scene: Scenario | PackedScenes, scene_index: np.ndarray | None = None,
+    parallel: bool | None = None,
 ) -> np.ndarray:
     """The reference's shaped reward (section 5 of the facts) at table centres (N, 2+)."""
     p, sc, idx = _prepare(points, scene, scene_index, 2)
     out = np.empty(p.shape[0])
-    _reward_kernel(p, idx, sc.goals, sc.obstacle_rects, sc.n_obstacles, sc.window, out)
+    _reward_kernel(p, idx, sc.goals, sc.obstacle_rects, sc.n_obstacles, sc.window, out, parallel=parallel)
     return out
