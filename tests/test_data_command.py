@@ -329,15 +329,9 @@ def test_import_reference_unknown_split(tmp_path, capsys):
 
 
 @pytest.fixture
-def no_home_minari(tmp_path, monkeypatch):
+def no_home_minari(isolated_minari_home):
     pytest.importorskip("h5py", reason="Minari's hdf5 storage needs h5py: pip install 'minari[hdf5]'")
     pytest.importorskip("minari")
-    home = tmp_path / "home"
-    home.mkdir()
-    monkeypatch.setenv("HOME", str(home))
-    monkeypatch.delenv("MINARI_DATASETS_PATH", raising=False)
-    yield
-    assert not (home / ".minari").exists()
 
 
 def test_minari_round_trip(dataset, tmp_path, capsys, no_home_minari):

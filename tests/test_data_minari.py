@@ -21,15 +21,7 @@ from cocarry.data.minari_export import (  # noqa: E402
 from cocarry.sim.table_carry import TableCarryEnv  # noqa: E402
 
 
-@pytest.fixture(autouse=True)
-def _no_home_minari(tmp_path, monkeypatch):
-    """Any fallback to ~/.minari would land in this fake home and fail the test."""
-    home = tmp_path / "home"
-    home.mkdir()
-    monkeypatch.setenv("HOME", str(home))
-    monkeypatch.delenv("MINARI_DATASETS_PATH", raising=False)
-    yield
-    assert not (home / ".minari").exists()
+pytestmark = pytest.mark.usefixtures("isolated_minari_home")
 
 
 def test_round_trip(tmp_path):
