@@ -23,13 +23,14 @@ Why correlated draws. With the model's own independent draws the 64 futures of t
 model end within about 10 px of each other after 3 s; when that bundle heads for an obstacle
 there is nothing else to choose. With rho = 0.9 they spread about 4x wider, and the best of them
 lies closer to what the team really did. Against simulated people (sim-human, seed 0) on the
-dataset's 15 unseen-map scenarios success went from 10/15 to 15/15; on 40 sampled unseen
-configurations (seed 1) it is 36/40.
+dataset's 15 unseen-map scenarios success went from 10/15 to 15/15 (the earlier checkpoint,
+planning every third frame); with the shipped checkpoint and these defaults it is 15/15 there
+and 38/40 on 40 sampled unseen configurations (seed 1).
 
 Why replan every third frame. Replanning at every frame picks a fresh best among fresh
 random candidates 30 times a second, so the plan the robot tracks keeps switching between ways
-round an obstacle while its partner commits to one. On the 40 unseen configurations above,
-planning every frame succeeded 30/40, every third frame 36/40.
+round an obstacle while its partner commits to one. On the 40 unseen configurations above
+(earlier checkpoint), planning every frame succeeded 30/40, every third frame 36/40.
 
 Real time. With ``realtime=True`` (the ``vrnn`` partner) ``act`` never starts a planning cycle
 that its measured cost says would end past ``budget_s`` (one 30 Hz frame by default) after
