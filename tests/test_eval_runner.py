@@ -92,6 +92,18 @@ def test_killed_sweep_resumes_without_repeating(tmp_path):
     assert all(load_episode(r["episode"]).n_steps == r["steps"] for r in res)
 
 
+def test_a_cached_episode_of_another_sweep_is_refused_not_reused(tmp_path):
+    tasks = tasks_for([EASY.to_dict()], "idle", "idle", 0, max_steps=20)
+    run_sweep(tasks, tmp_path, progress=False)
+    assert run_sweep(tasks, tmp_path, progress=False)[0]["task"]["robot"] == "idle"  # same sweep: reused
+    with pytest.raises(ValueError, match=r"ep-00000\.json: .*another sweep.*robot 'idle' \(asked 'follower'\)"):
+        run_sweep(tasks_for([EASY.to_dict()], "follower", "idle", 0, max_steps=20), tmp_path, progress=False)
+    with pytest.raises(ValueError, match=r"seed 0 \(asked 1\)"):
+        run_sweep(tasks_for([EASY.to_dict()], "idle", "idle", 1, max_steps=20), tmp_path, progress=False)
+    with pytest.raises(ValueError, match="a different scenario"):
+        run_sweep(tasks_for([WALLED.to_dict()], "idle", "idle", 0, max_steps=20), tmp_path, progress=False)
+
+
 @pytest.mark.slow
 def test_ray_backend_matches_local(tmp_path):
     pytest.importorskip("ray")

@@ -100,6 +100,25 @@ def test_user_partner_by_import_path_plays_an_episode(tmp_path, monkeypatch):
         protocol.make_partner("my_partner_mod:nothing", "robot", np.random.default_rng(0))
 
 
+def test_follower_reads_the_sensor_and_pushes_along():
+    class Pusher:
+        def reset(self, scenario):
+            pass
+
+        def act(self, obs):  # pushes (0.3, -0.4) for 40 steps, then lets go
+            return np.array([0.3, -0.4]) if obs["step"] < 40 else np.zeros(2)
+
+    for effort, expected in (("match", [0.3, -0.4]), ("full", [0.6, -0.8])):
+        robot = protocol.make_partner(f"follower?effort={effort}", "robot", np.random.default_rng(0))
+        ep = run_episode(TRAIN[30], robot, Pusher(), max_steps=60)
+        assert np.all(ep.actions[0, :2] == 0.0)  # the sensor reads the partner's last push
+        assert np.allclose(ep.actions[1:41, :2], expected)
+        # after the partner lets go: "match" lets go too, "full" keeps pushing the last way
+        assert np.allclose(ep.actions[42:, :2], 0.0 if effort == "match" else expected)
+    with pytest.raises(ValueError, match="effort"):
+        protocol.make_partner("follower?effort=lots", "robot", np.random.default_rng(0))
+
+
 # ------------------------------------------------------------------ what a person perceives
 
 

@@ -71,7 +71,9 @@ def run_task(task: Task, out_dir: str | os.PathLike[str]) -> dict[str, Any]:
     out = Path(out_dir)
     cached = out / f"{task.key}.json"
     if cached.exists():
-        return json.loads(cached.read_text())
+        summary = json.loads(cached.read_text())
+        _check_same_task(cached, summary.get("task"), task)
+        return summary
     ss = np.random.SeedSequence(task.seed, spawn_key=(task.index,))
     robot_rng, human_rng = (np.random.default_rng(s) for s in ss.spawn(2))
     robot = _partner(task.robot, "robot", task, robot_rng)
@@ -85,6 +87,21 @@ def run_task(task: Task, out_dir: str | os.PathLike[str]) -> dict[str, Any]:
     summary = {**episode_summary(ep), "task": asdict(task), "episode": str(episode_path)}
     atomic_write_text(cached, json.dumps(summary))
     return summary
+
+
+def _check_same_task(path: Path, stored: Any, task: Task) -> None:
+    """A cached summary is only reused for the task that produced it: the same directory
+    swept with another partner, seed or scenario list would otherwise hand back the old
+    results under the new names."""
+    wanted = json.loads(json.dumps(asdict(task)))
+    if stored == wanted:
+        return
+    stored = stored if isinstance(stored, dict) else {}
+    diff = [f"{k} {stored.get(k)!r} (asked {wanted[k]!r})" for k in wanted if stored.get(k) != wanted[k]]
+    if "scenario" in (d.split(" ", 1)[0] for d in diff):  # scenarios are long: name them only
+        diff = [d for d in diff if not d.startswith("scenario ")] + ["a different scenario"]
+    raise ValueError(f"{path}: this output directory holds another sweep's episode ({'; '.join(diff)}); "
+                     f"use another --out, or delete it to rerun")
 
 
 def _one_thread_per_worker() -> None:

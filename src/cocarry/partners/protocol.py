@@ -44,6 +44,7 @@ PartnerFactory = Callable[[str, np.random.Generator], Partner]
 # simulated people); users name their own by import path instead.
 BUILTIN_PARTNERS: dict[str, str] = {
     "idle": "cocarry.partners.basic:idle",
+    "follower": "cocarry.partners.basic:follower",
     "sim-human": "cocarry.partners.simulated:sim_human",
     "rrt": "cocarry.planners.rrt:rrt",
     "rrt-central": "cocarry.planners.rrt:rrt_central",

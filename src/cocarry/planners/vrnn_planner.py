@@ -32,6 +32,17 @@ random candidates 30 times a second, so the plan the robot tracks keeps switchin
 round an obstacle while its partner commits to one. On the 40 unseen configurations above
 (earlier checkpoint), planning every frame succeeded 30/40, every third frame 36/40.
 
+How fast it can be. The simulated person regulates the table's speed (it pushes less when
+the table goes faster than it likes), so a robot cannot simply push the team faster; what it
+adds is leading: it keeps pushing along its plan while the person hesitates, slows near an
+obstacle or dithers between routes. Against ``follower``, an ideal follower that senses the
+person's push and adds the same (``effort=match``) or full force the same way (``effort=full``),
+the same people took 18.76 s and 17.13 s on the 40 sampled unseen configurations above (95 %
+and 90 % success), and 18.34 s and 19.01 s on the dataset's unseen scenarios; this planner
+16.28 s and 16.40 s. A shortest-path terminal value in the score (the distance to the goal
+round the obstacles, at 0.1 and 0.3 per px) made it cut closer and argue with its partner
+about the way round: 35/40 both, 16.45 s and 16.78 s.
+
 Real time. With ``realtime=True`` (the ``vrnn`` partner) ``act`` never starts a planning cycle
 that its measured cost says would end past ``budget_s`` (one 30 Hz frame by default) after
 ``act`` was entered: it keeps tracking the previous plan and counts the cycle as skipped. With
