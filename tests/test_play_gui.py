@@ -409,18 +409,19 @@ def test_ctrl_c_keeps_finished_episodes_and_no_partial_file(tmp_path: Path, near
            "--record", str(rec)]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 20
+        deadline = time.monotonic() + 90  # a fresh clone compiles the geometry kernels first
         while len(list(rec.glob("*.npz"))) < 3 and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.05)
+        assert proc.poll() is None and len(list(rec.glob("*.npz"))) >= 3, "play should be recording by now"
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=15)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    # SDL turns SIGINT into a window-close event (exit 0); without SDL's handler it is a
-    # KeyboardInterrupt (130). Both print the summary.
-    assert proc.returncode in (0, 130), err
+    # SIGINT is a KeyboardInterrupt (SDL's handler is off): the summary, then exit code 130
+    # (or death by the signal itself, if it lands while the interpreter shuts down)
+    assert proc.returncode in (130, -signal.SIGINT), err
     assert "Traceback" not in err
     summary = json.loads(out)
     files = sorted(rec.iterdir())

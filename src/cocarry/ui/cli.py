@@ -39,7 +39,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    try:  # the subcommands' imports (torch, numba, pygame) take a second: Ctrl+C may land there
+        parser = build_parser()
+    except KeyboardInterrupt:
+        print("cocarry: interrupted", file=sys.stderr)
+        return 130
     args = parser.parse_args(argv)
     if not hasattr(args, "func"):
         parser.print_help()
