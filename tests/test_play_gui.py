@@ -407,7 +407,10 @@ def test_ctrl_c_keeps_finished_episodes_and_no_partial_file(tmp_path: Path, near
     cmd = [sys.executable, "-m", "cocarry.ui.cli", "play", "--map-set", near_map, "--robot", "idle",
            "--human", "idle", "--max-steps", "5", "--fps", "600", "--scale", "0.25", "--json",
            "--record", str(rec)]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # as from a terminal: a runner that started us in the background (SIGINT ignored, which
+    # every child inherits) would otherwise make the signal a no-op
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 90  # a fresh clone compiles the geometry kernels first
         while len(list(rec.glob("*.npz"))) < 3 and time.monotonic() < deadline and proc.poll() is None:

@@ -450,8 +450,8 @@ def run(args: argparse.Namespace) -> int:
     session = PlaySession(config, recorder=recorder, log=lambda m: print(f"cocarry play: {m}", file=sys.stderr))
     renderer = render.TableRenderer(session.map_set.window, scale=args.scale)
     os.environ.setdefault("SDL_VIDEO_X11_WMCLASS", "cocarry")  # window class for WMs and xdotool
-    # Ctrl+C stays Python's KeyboardInterrupt: SDL's own handler would turn it into a close
-    # event, which is lost when the signal lands while SDL is still starting up
+    # Ctrl+C stays Python's KeyboardInterrupt (exit 130, as in every other command), not the
+    # window-close event SDL's own handler would make of it
     os.environ.setdefault("SDL_NO_SIGNAL_HANDLERS", "1")
     viewer = render.Viewer(renderer.size, fps=config.fps, title="cocarry play")
     try:
