@@ -97,6 +97,8 @@ def test_config_yaml_documents_and_round_trips_the_defaults(tmp_path):
     ("model:\n  history: 200\n", "history .* must be shorter"),
     ("model:\n  x_dim: 12\n", "x_dim/y_dim must be 8/4"),
     ("model:\n  residual: 1\n", "'residual' must be true or false"),
+    ("lr_schedule: step\n", "'lr_schedule' must be 'plateau' or 'cosine'"),
+    ("lr_floor: 0\n", "'lr_floor' must be a number in \\(0, 1\\]"),
 ])
 def test_bad_config_is_rejected_with_its_field(tmp_path, text, message):
     (tmp_path / "bad.yaml").write_text(text)
@@ -166,9 +168,21 @@ def _env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": str(ROOT / "src") + os.pathsep + os.environ.get("PYTHONPATH", "")}
 
 
-def test_resume_after_kill_reproduces_the_uninterrupted_run(dataset, tmp_path):
+def test_cosine_schedule_decays_per_batch_to_its_floor(dataset, tmp_path):
+    summary = train(dataset, tmp_path / "c", tiny_config(epochs=3, lr=1e-2, lr_schedule="cosine", lr_floor=0.1),
+                    progress=False, log=lambda s: None)
+    history = json.loads((tmp_path / "c" / "history.json").read_text())
+    steps = [r["step"] for r in history]  # batches done after each epoch
+    total = steps[-1]
+    expected = [1e-3 + 0.5 * (1e-2 - 1e-3) * (1 + np.cos(np.pi * s / total)) for s in steps]
+    assert [r["lr"] for r in history] == pytest.approx(expected)
+    assert history[-1]["lr"] == pytest.approx(1e-3) and summary["epochs"] == 3
+
+
+@pytest.mark.parametrize("schedule", ["plateau", "cosine"])
+def test_resume_after_kill_reproduces_the_uninterrupted_run(dataset, tmp_path, schedule):
     config = tmp_path / "tiny.yaml"
-    config.write_text(yaml.safe_dump({**TINY, "epochs": 5, "figure_every": 0}))
+    config.write_text(yaml.safe_dump({**TINY, "epochs": 5, "figure_every": 0, "lr_schedule": schedule}))
     base = ["train", "--data", str(dataset), "--config", str(config), "--quiet"]
     subprocess.run(_cli(*base, "--out", str(tmp_path / "full")), check=True, env=_env(), capture_output=True)
     proc = subprocess.Popen(_cli(*base, "--out", str(tmp_path / "killed")), env=_env(),

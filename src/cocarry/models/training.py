@@ -20,6 +20,10 @@ schedule over the whole run (``beta_cycles`` cycles, rising from 0 to 1 over the
 ``beta_ramp`` of each, then held at 1), indexed by the global batch counter. The validation
 loss is the same with beta = 1 (the negative ELBO, comparable across epochs) on fixed noise;
 it drives the learning-rate plateau schedule, early stopping and the choice of ``best.pt``.
+``lr_schedule: cosine`` replaces the plateau schedule by a per-batch cosine decay to
+``lr_floor * lr``: a short run then ends annealed, at its plateau. On the default dataset 16
+epochs at lr 4e-3 that way (about 9 minutes) reached 4.39, but planned worse than the shipped
+paper-schedule model (31 against 38 of 40 unseen-map episodes), so the paper's stays the default.
 
 Determinism: the weights are initialised after ``torch.manual_seed(seed)``, the batch order
 comes from a numpy Generator and the posterior noise from a torch Generator, both seeded from
@@ -88,6 +92,9 @@ class TrainConfig:
     epochs: int = _opt(200, "maximum epochs")
     batch_size: int = _opt(64, "windows per batch")
     lr: float = _opt(8e-4, "Adam learning rate")
+    lr_schedule: str = _opt("plateau", "'plateau': reduce on validation plateaus (the paper); 'cosine': "
+                                       "decay to lr_floor * lr along a cosine over the whole run, per batch")
+    lr_floor: float = _opt(0.02, "the cosine schedule's final learning rate, as a fraction of lr")
     plateau_factor: float = _opt(0.7, "learning-rate factor when validation loss plateaus")
     plateau_patience: int = _opt(5, "epochs without improvement before the learning rate drops")
     early_stop_patience: int = _opt(20, "epochs without improvement before training stops")
@@ -108,6 +115,8 @@ class TrainConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"config {name!r} must be a positive integer, got {value!r}")
+        if self.lr_schedule not in ("plateau", "cosine"):
+            raise ValueError(f"config 'lr_schedule' must be 'plateau' or 'cosine', got {self.lr_schedule!r}")
         for name in ("figure_every", "seed"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
@@ -115,6 +124,7 @@ class TrainConfig:
         for name, lo, hi, lo_ok, hi_ok in (("lr", 0, math.inf, False, False), ("grad_clip", 0, math.inf, False, False),
                                            ("recon_weight", 0, math.inf, False, False),
                                            ("plateau_factor", 0, 1, False, False), ("beta_ramp", 0, 1, False, True),
+                                           ("lr_floor", 0, 1, False, True),
                                            ("min_delta", 0, math.inf, True, False), ("val_fraction", 0, 1, True, False)):
             value = getattr(self, name)
             ok = isinstance(value, (int, float)) and not isinstance(value, bool)
@@ -296,7 +306,8 @@ def validation_figure(model: MotionModel, data: TrainData, config: TrainConfig):
 
 def _train_epoch(net: VRNN, opt: torch.optim.Optimizer, windows: Windows, config: TrainConfig,
                  rng: np.random.Generator, gen: torch.Generator, step: int, total_steps: int, writer: Any,
-                 bar: Callable[..., Any] | None, epoch: int) -> tuple[list[float], int, float]:
+                 bar: Callable[..., Any] | None, epoch: int,
+                 after_step: Callable[[], Any] | None = None) -> tuple[list[float], int, float]:
     """One pass over the windows in the order drawn from ``rng``; returns the epoch's mean
     [loss, recon, kl] per real step, the new global step and the last beta."""
     net.train()
@@ -317,6 +328,8 @@ def _train_epoch(net: VRNN, opt: torch.optim.Optimizer, windows: Windows, config
         loss.backward()
         torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
         opt.step()
+        if after_step is not None:
+            after_step()
         r, k, n = float(recon.detach().sum()), float(kl.detach().sum()), float(n_real)
         r *= config.recon_weight
         sums += (r + beta * k, r, k)
@@ -386,12 +399,15 @@ def train(
     net = VRNN(config.model)
     net.set_normalization(**fit_normalization(data.train, config.model.residual))
     opt = torch.optim.Adam(net.parameters(), lr=config.lr)
-    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=config.plateau_factor,
-                                                       patience=config.plateau_patience)
-    rng = np.random.default_rng(config.seed)
-    gen = torch.Generator().manual_seed(config.seed)
     n_batches = math.ceil(len(data.train) / config.batch_size)
     total_steps = config.epochs * n_batches
+    if config.lr_schedule == "cosine":
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total_steps, eta_min=config.lr * config.lr_floor)
+    else:
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=config.plateau_factor,
+                                                           patience=config.plateau_patience)
+    rng = np.random.default_rng(config.seed)
+    gen = torch.Generator().manual_seed(config.seed)
     epoch = step = bad_epochs = 0
     best = {"val_loss": math.inf, "epoch": -1}
     history: list[dict[str, Any]] = []
@@ -424,12 +440,14 @@ def train(
                 stop_reason = "early_stop"
                 break
             sums, step, beta = _train_epoch(net, opt, data.train, config, rng, gen, step, total_steps, writer,
-                                            tqdm if progress else None, epoch)
+                                            tqdm if progress else None, epoch,
+                                            sched.step if config.lr_schedule == "cosine" else None)
             net.eval()
             val = validation_loss(net, data.val, config.batch_size, config.seed + 1, config.recon_weight)
             model = MotionModel(net)
             futures = sampled_futures_error(model, data, config)
-            sched.step(val["loss"])
+            if config.lr_schedule == "plateau":
+                sched.step(val["loss"])
             epoch += 1
             improved = val["loss"] < best["val_loss"] - config.min_delta
             if improved:
