@@ -97,9 +97,8 @@ def _check_same_task(path: Path, stored: Any, task: Task) -> None:
     if stored == wanted:
         return
     stored = stored if isinstance(stored, dict) else {}
-    diff = [f"{k} {stored.get(k)!r} (asked {wanted[k]!r})" for k in wanted if stored.get(k) != wanted[k]]
-    if "scenario" in (d.split(" ", 1)[0] for d in diff):  # scenarios are long: name them only
-        diff = [d for d in diff if not d.startswith("scenario ")] + ["a different scenario"]
+    diff = ["a different scenario" if k == "scenario" else f"{k} {stored.get(k)!r} (asked {wanted[k]!r})"
+            for k in wanted if stored.get(k) != wanted[k]]  # scenarios are long: named, not shown
     raise ValueError(f"{path}: this output directory holds another sweep's episode ({'; '.join(diff)}); "
                      f"use another --out, or delete it to rerun")
 

@@ -121,10 +121,12 @@ class MotionModel:
         if rng is None:
             raise ValueError("rollout needs rng (a numpy Generator or seed) or explicit noise")
         draws = np.random.default_rng(rng).standard_normal(shape, dtype=np.float32)
-        if correlation > 0.0:
-            rho, fresh = np.float32(correlation), np.float32(math.sqrt(1.0 - correlation**2))
-            for t in range(1, shape[1]):
-                draws[:, t] = rho * draws[:, t - 1] + fresh * draws[:, t]
+        if correlation > 0.0:  # the recurrence as one IIR filter along the horizon (no step loop)
+            from scipy.signal import lfilter
+
+            rho = np.float32(correlation)
+            draws[:, 1:] *= np.float32(math.sqrt(1.0 - correlation**2))
+            draws = lfilter(np.ones(1, np.float32), np.array([1.0, -rho], np.float32), draws, axis=1)
         return draws
 
     def rollout_from(self, context: Context, scenario: Scenario, n_samples: int, horizon: int, *,

@@ -401,7 +401,8 @@ def train(
     opt = torch.optim.Adam(net.parameters(), lr=config.lr)
     n_batches = math.ceil(len(data.train) / config.batch_size)
     total_steps = config.epochs * n_batches
-    if config.lr_schedule == "cosine":
+    cosine = config.lr_schedule == "cosine"  # stepped per batch; "plateau" per epoch on val loss
+    if cosine:
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=total_steps, eta_min=config.lr * config.lr_floor)
     else:
         sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=config.plateau_factor,
@@ -441,12 +442,12 @@ def train(
                 break
             sums, step, beta = _train_epoch(net, opt, data.train, config, rng, gen, step, total_steps, writer,
                                             tqdm if progress else None, epoch,
-                                            sched.step if config.lr_schedule == "cosine" else None)
+                                            sched.step if cosine else None)
             net.eval()
             val = validation_loss(net, data.val, config.batch_size, config.seed + 1, config.recon_weight)
             model = MotionModel(net)
             futures = sampled_futures_error(model, data, config)
-            if config.lr_schedule == "plateau":
+            if not cosine:
                 sched.step(val["loss"])
             epoch += 1
             improved = val["loss"] < best["val_loss"] - config.min_delta

@@ -39,20 +39,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    try:  # the subcommands' imports (torch, numba, pygame) take a second: Ctrl+C may land there
-        parser = build_parser()
+    try:  # also around the subcommands' imports (torch, numba, pygame): Ctrl+C may land there
+        return _run(argv)
     except KeyboardInterrupt:
         print("cocarry: interrupted", file=sys.stderr)
         return 130
+
+
+def _run(argv: Sequence[str] | None) -> int:
+    parser = build_parser()
     args = parser.parse_args(argv)
     if not hasattr(args, "func"):
         parser.print_help()
         return 2
     try:
         return int(args.func(args) or 0)
-    except KeyboardInterrupt:
-        print("cocarry: interrupted", file=sys.stderr)
-        return 130
     except (ValueError, FileNotFoundError, FileExistsError) as exc:
         print(f"cocarry {args.command}: error: {exc}", file=sys.stderr)
         return 2
