@@ -49,3 +49,26 @@ def _without_timings(tree):
     if isinstance(tree, list):
         return [_without_timings(v) for v in tree]
     return tree
+
+
+def test_reproduce_train_uses_the_fast_preset_with_the_seed_and_epoch_overrides(tmp_path, monkeypatch):
+    """--train must fit a laptop: the 10-minute ``fast`` schedule, not the paper's 200 epochs.
+    (The run stops right after the training call; the pipeline itself is tested above.)"""
+    import cocarry.eval.reproduce as reproduce
+    import cocarry.models.training as training
+
+    class Stop(Exception):
+        pass
+
+    seen = {}
+
+    def fake_train(data_dir, run_dir, config=None, *, overrides=None, **kw):
+        seen.update(config=config, overrides=overrides, run_dir=run_dir)
+        raise Stop
+
+    monkeypatch.setattr(reproduce, "build_dataset", lambda *a, **k: {})
+    monkeypatch.setattr(training, "train", fake_train)
+    with pytest.raises(Stop):
+        reproduce.reproduce(tmp_path, settings=reproduce.Settings.make(True, train=True, seed=3), progress=False)
+    assert seen["config"] == training.load_config("fast")
+    assert seen["overrides"] == {"seed": 3, "epochs": 2} and seen["run_dir"] == tmp_path / "train"

@@ -19,7 +19,7 @@ import yaml
 from _motion_helpers import carry_episode, write_dataset
 from cocarry.models import features as feat
 from cocarry.models.checkpoint import load_model, read_checkpoint
-from cocarry.models.training import TrainConfig, beta_at, config_yaml, load_config, train
+from cocarry.models.training import TrainConfig, beta_at, config_yaml, load_config, presets, train
 from cocarry.models.vrnn import VRNN, VRNNConfig
 from cocarry.models.windows import cut_windows, fit_normalization, window_starts
 from cocarry.ui.cli import main
@@ -89,6 +89,18 @@ def test_config_yaml_documents_and_round_trips_the_defaults(tmp_path):
     cfg = load_config(tmp_path / "partial.yaml")
     assert (cfg.epochs, cfg.lr, cfg.model.history, cfg.model.length) == (7, 1e-3, 10, 120)
     assert cfg.with_overrides(epochs=3, seed=None).epochs == 3
+
+
+def test_packaged_preset_loads_by_name_and_a_missing_file_names_the_presets(tmp_path, monkeypatch):
+    assert "fast" in presets()
+    fast = load_config("fast")
+    assert (fast.lr, fast.lr_schedule, fast.epochs, fast.beta_cycles, fast.recon_weight) == (4e-3, "cosine", 16, 2, 40.0)
+    assert fast.model == TrainConfig().model and fast.batch_size == TrainConfig().batch_size
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "fast").write_text("epochs: 3\n")  # a file of that name wins over the preset
+    assert load_config("fast").epochs == 3
+    with pytest.raises(ValueError, match="nope.yaml: cannot read config .*packaged presets: .*fast"):
+        load_config(tmp_path / "nope.yaml")
 
 
 @pytest.mark.parametrize("text, message", [

@@ -3,7 +3,8 @@
 Steps (each timed, each writing JSON under ``OUT``):
 
 1. the default synthetic dataset (built, or resumed, in ``--data``; ``OUT/dataset`` by default),
-2. the motion model: the checkpoint shipped with cocarry, or one trained now (``--train``),
+2. the motion model: the checkpoint shipped with cocarry, or one trained now (``--train``,
+   with the ``fast`` preset of :mod:`cocarry.models.training`, about 10 minutes on 2 cores),
 3. Table I: plans against ground truth (no human in the loop), centralized RRT vs VRNN, on the
    ``test_holdout`` and ``unseen_map`` splits (:mod:`cocarry.eval.plans`),
 4. Table II: success rate and time to completion with a human partner, Dec-RRT vs VRNN, on the
@@ -146,11 +147,11 @@ def reproduce(out_dir: str | Path, *, data: str | Path | None = None, model: str
         manifest = build_dataset(data_dir, settings.seed, workers=settings.workers, progress=progress,
                                  quick=settings.quick)
     if settings.train:
-        from cocarry.models.training import train
+        from cocarry.models.training import load_config, train
 
         with timer.part("training"):
             overrides = {"seed": settings.seed, "epochs": settings.train_epochs}
-            train(data_dir, out / "train", overrides=overrides, resume=(out / "train" / "last.pt").exists(),
+            train(data_dir, out / "train", load_config("fast"), overrides=overrides, resume=(out / "train" / "last.pt").exists(),
                   progress=progress)
         model = str(out / "train")
     motion = load_model(model)

@@ -21,9 +21,15 @@ schedule over the whole run (``beta_cycles`` cycles, rising from 0 to 1 over the
 loss is the same with beta = 1 (the negative ELBO, comparable across epochs) on fixed noise;
 it drives the learning-rate plateau schedule, early stopping and the choice of ``best.pt``.
 ``lr_schedule: cosine`` replaces the plateau schedule by a per-batch cosine decay to
-``lr_floor * lr``: a short run then ends annealed, at its plateau. On the default dataset 16
+``lr_floor * lr``: a short run then ends annealed (flat). On the default dataset 16
 epochs at lr 4e-3 that way (about 9 minutes) reached 4.39, but planned worse than the shipped
-paper-schedule model (31 against 38 of 40 unseen-map episodes), so the paper's stays the default.
+paper-schedule model (31 against 38 of 40 unseen-map episodes): it ended with a KL of 1.0 per
+step against the shipped model's 1.5, carrying less of the team's intent in the latent. The
+packaged preset ``fast`` (``load_config("fast")``, ``presets/fast.yaml``) adds
+``recon_weight: 40``, which keeps the KL near 3, and plans about as well as the shipped model
+after 9.4 minutes of training: 115 against 113 of 120 sampled unseen-map episodes, 38 against
+42 of the dataset's 15 unseen scenarios run with three seeds. It is not at the plateau: the
+same schedule over 32 epochs ends 24 % lower. The defaults stay the paper's.
 
 Determinism: the weights are initialised after ``torch.manual_seed(seed)``, the batch order
 comes from a numpy Generator and the posterior noise from a torch Generator, both seeded from
@@ -182,11 +188,23 @@ def config_yaml(config: TrainConfig = TrainConfig()) -> str:
     return "\n".join(lines) + "\n"
 
 
+PRESETS_DIR = Path(__file__).parent / "presets"
+
+
+def presets() -> list[str]:
+    """Names of the packaged training configurations (``cocarry train --config NAME``)."""
+    return sorted(p.stem for p in PRESETS_DIR.glob("*.yaml"))
+
+
 def load_config(path: str | os.PathLike[str]) -> TrainConfig:
+    """A configuration from a YAML file, or a packaged preset by name (see :func:`presets`);
+    missing keys keep their defaults."""
+    if not Path(path).exists() and str(path) in presets():
+        path = PRESETS_DIR / f"{path}.yaml"
     try:
         data = yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
     except OSError as exc:
-        raise ValueError(f"{path}: cannot read config ({exc})") from None
+        raise ValueError(f"{path}: cannot read config ({exc}); packaged presets: {', '.join(presets())}") from None
     except yaml.YAMLError as exc:
         raise ValueError(f"{path}: invalid YAML ({exc})") from None
     return TrainConfig.from_dict(data, where=str(path))

@@ -39,9 +39,18 @@ obstacle or dithers between routes. Against ``follower``, an ideal follower that
 person's push and adds the same (``effort=match``) or full force the same way (``effort=full``),
 the same people took 18.76 s and 17.13 s on the 40 sampled unseen configurations above (95 %
 and 90 % success), and 18.34 s and 19.01 s on the dataset's unseen scenarios; this planner
-16.28 s and 16.40 s. A shortest-path terminal value in the score (the distance to the goal
-round the obstacles, at 0.1 and 0.3 per px) made it cut closer and argue with its partner
-about the way round: 35/40 both, 16.45 s and 16.78 s.
+16.28 s and 16.40 s; on 120 sampled unseen configurations (seed 1) 113/120 and 16.30 s (SD
+1.9 s, so a 40-episode mean is only good to about 0.3 s). In cruise the team moves at 43.5
+px/s, the person's own preferred speed, so what remains is path length: a run's completion
+time grows by 0.029 s per px of path, and the paths exceed the shortest one taken in the same
+configuration (by other people) by 33 px on average, about a second. A shortest-path terminal
+value in the score (the distance to the goal round the obstacles, at 0.1 and 0.3 per px) made
+it cut closer and argue with its partner about the way round: 35/40 both, 16.45 s and 16.78 s.
+A straight-line progress term (0.15 per px of the candidate's approach to the goal) steered
+into obstacles and round them: 110/120, 17.0 s. Priming the history with the table at rest
+(so the first plans come from a full observation period, as in training) started faster but
+failed more: 109/120, 16.13 s. The tracking gains are the best of those tried: a heading gain
+of 5 or 30 per rad instead of 15 gave 12/15 and 14/15 on the dataset's unseen scenarios.
 
 Real time. With ``realtime=True`` (the ``vrnn`` partner) ``act`` never starts a planning cycle
 that its measured cost says would end past ``budget_s`` (one 30 Hz frame by default) after

@@ -3,6 +3,7 @@
 Examples::
 
     cocarry train --data /tmp/cocarry_default --out runs/vrnn
+    cocarry train --data DIR --out runs/vrnn --config fast   # the 10-minute schedule (presets/fast.yaml)
     cocarry train --data DIR --out runs/vrnn --config my.yaml --epochs 50 --seed 1
     cocarry train --data DIR --out runs/vrnn --resume        # continue a killed run exactly
     cocarry train --print-config > my.yaml                   # the documented defaults
@@ -25,7 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, help="dataset directory (train/ and val/ splits)")
     p.add_argument("--out", type=Path, help="run directory")
-    p.add_argument("--config", type=Path, help="YAML configuration (missing keys keep their defaults)")
+    p.add_argument("--config", help="YAML configuration file, or the name of a packaged one: 'fast' (a 10-minute "
+                                    "schedule); missing keys keep their defaults")
     p.add_argument("--epochs", type=int, help="override the maximum number of epochs")
     p.add_argument("--seed", type=int, help="override the seed")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
