@@ -117,6 +117,15 @@ def test_pose_error_wraps_the_heading():
         PController(-1.0)
 
 
+def test_heading_limit_caps_the_turning_share_of_the_wrench():
+    limited = PController((0.15, 0.15, 15.0), heading_limit=0.3)
+    assert limited.wrench([0, 0, 0], [10, 0, 1.0]) == pytest.approx([1.5, 0.0, 4.5])  # 1 rad read as 0.3
+    assert limited.wrench([0, 0, 0.5], [10, 0, 0.3]) == pytest.approx([1.5, 0.0, -3.0])  # under the limit
+    assert limited.wrench([0, 0, 6.0], [0, 0, 0.5]) == pytest.approx([0.0, 0.0, 4.5])  # wrapped first
+    with pytest.raises(ValueError, match="heading_limit"):
+        PController(heading_limit=0.0)
+
+
 def test_controllers_push_towards_a_waypoint_straight_ahead():
     obs = observation(0.0, 0, np.array([100.0, 100.0, math.pi, 0, 0, 0]), np.zeros(2))
     # along the table (heading pi: the robot end at -x): no turning needed, full push to +x

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,7 @@ import yaml
 from _motion_helpers import carry_episode, write_dataset
 from cocarry.models import features as feat
 from cocarry.models.checkpoint import load_model, read_checkpoint
-from cocarry.models.training import TrainConfig, beta_at, config_yaml, load_config, presets, train
+from cocarry.models.training import TrainConfig, batch_gradient, beta_at, config_yaml, load_config, presets, train
 from cocarry.models.vrnn import VRNN, VRNNConfig
 from cocarry.models.windows import cut_windows, fit_normalization, window_starts
 from cocarry.ui.cli import main
@@ -144,6 +145,25 @@ def test_loss_decreases_on_a_tiny_dataset():
         opt.step()
         losses.append(float(loss.detach()))
     assert np.mean(losses[-5:]) < 0.75 * np.mean(losses[:5])
+
+
+@pytest.mark.parametrize("shards", [1, 3])
+def test_batch_gradient_on_shards_is_the_whole_batch_gradient(shards):
+    w = cut_windows([carry_episode(i, 60) for i in range(4)], length=20, stride=10)  # 13 windows
+    torch.manual_seed(0)
+    net = VRNN(VRNNConfig(embed_hidden=16, coder_hidden=32, rnn_hidden=16, history=5, length=20))
+    net.set_normalization(**fit_normalization(w))
+    params = list(net.parameters())
+    x, mask = torch.from_numpy(w.x), torch.from_numpy(w.mask)
+    mask[-1, 12:] = 0.0  # a padded window: its loss is per real step of the whole batch
+    noise = torch.randn((len(x), 20, 6), generator=torch.Generator().manual_seed(0))
+    recon, kl = net.elbo_terms(x, mask, noise)
+    ((10.0 * recon.sum() + 0.3 * kl.sum()) / mask.sum()).backward()
+    with ThreadPoolExecutor(shards) as pool:
+        r, k, grads = batch_gradient(net, params, x, mask, noise, 10.0, 0.3, pool, shards)
+    assert (r, k) == (pytest.approx(float(recon.sum()), rel=1e-5), pytest.approx(float(kl.sum()), rel=1e-5))
+    for p, g in zip(params, grads):
+        assert torch.allclose(g, p.grad, rtol=1e-4, atol=1e-6)
 
 
 def test_same_seed_same_run_and_outputs(dataset, tmp_path):

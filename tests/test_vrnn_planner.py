@@ -57,6 +57,17 @@ def test_clearance_margin_charges_steps_near_a_wall_linearly():
     assert margin[1] == pytest.approx(plain[1])
 
 
+def test_rotation_penalty_charges_each_radian_turned_even_across_the_wrap():
+    steady = straight(150.0)
+    turning = steady.copy()
+    turning[:, 2] = np.linspace(-0.3, 0.3, 60) % (2 * np.pi)  # 0.6 rad in all, through 2 pi -> 0
+    futures = np.stack([steady, turning])
+    plain, _ = score_candidates(futures, SC, 5.0, 5.0)
+    charged, _ = score_candidates(futures, SC, 5.0, 5.0, rotation_penalty=2.0)
+    assert charged[0] == pytest.approx(plain[0])
+    assert charged[1] == pytest.approx(plain[1] - 2.0 * 0.6)
+
+
 def obs_at(step: int, pose, last=(0.0, 0.0)) -> dict:
     state = np.r_[pose, 0.0, 0.0, 0.0]
     return observation(step / 30, step, state, np.asarray(last))

@@ -31,6 +31,19 @@ after 9.4 minutes of training: 115 against 113 of 120 sampled unseen-map episode
 42 of the dataset's 15 unseen scenarios run with three seeds. It is not at the plateau: the
 same schedule over 32 epochs ends 24 % lower. The defaults stay the paper's.
 
+Throughput and the plateau. Each batch runs in ``shards`` parts on as many threads
+(:func:`batch_gradient`): on 2 cores, batch 128 in two shards costs 4.2 ms per window against
+7.1 ms for batch 64 on one thread (``benchmarks/bench_training.py``). Progress follows the
+number of optimiser steps more than the windows seen: at batch 128 and lr 4e-3, 28 epochs (594
+s) ended at 13.6, worse than the preset; at lr 8e-3 they ended at 9.53 in 574 s, what the
+preset's schedule stretched to 32 epochs reached in 1127 s (batch 256 at lr 1.2e-2, stopped
+after 10 epochs, was behind the lr 8e-3 run at equal wall time). The same batch-128 schedule
+over 56 epochs levels off at 7.2-7.5 from epoch 42 on, about 14 minutes at that run's 20.5 s per
+epoch, so a 10-minute run still ends some 30 % above the plateau
+(``docs/training_plateau.png``). That 10-minute model planned worse than the preset (107 against
+115 of the 120 sampled unseen-map episodes, KL 1.9 against 3.0 per step), so the preset keeps
+its schedule.
+
 Determinism: the weights are initialised after ``torch.manual_seed(seed)``, the batch order
 comes from a numpy Generator and the posterior noise from a torch Generator, both seeded from
 ``seed`` and saved in ``last.pt`` with the model, optimiser, scheduler, epoch, global step
@@ -45,6 +58,7 @@ import json
 import math
 import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -97,6 +111,8 @@ class TrainConfig:
                                      "Gaussian decoder the ELBO assumes (standardised units)")
     epochs: int = _opt(200, "maximum epochs")
     batch_size: int = _opt(64, "windows per batch")
+    shards: int = _opt(2, "parts of each batch whose gradients are computed in parallel threads, one per "
+                          "core, and summed (changes results only by float summation order)")
     lr: float = _opt(8e-4, "Adam learning rate")
     lr_schedule: str = _opt("plateau", "'plateau': reduce on validation plateaus (the paper); 'cosine': "
                                        "decay to lr_floor * lr along a cosine over the whole run, per batch")
@@ -115,7 +131,7 @@ class TrainConfig:
     log_every: int = _opt(10, "batches between TensorBoard scalar points")
 
     def __post_init__(self) -> None:
-        positive = ("stride", "min_steps", "epochs", "batch_size", "plateau_patience", "early_stop_patience",
+        positive = ("stride", "min_steps", "epochs", "batch_size", "shards", "plateau_patience", "early_stop_patience",
                     "beta_cycles", "val_windows", "val_samples", "log_every")
         for name in positive:
             value = getattr(self, name)
@@ -265,17 +281,31 @@ def _batches(n: int, size: int, order: np.ndarray | None = None) -> list[np.ndar
     return [idx[i : i + size] for i in range(0, n, size)]
 
 
-@torch.no_grad()
-def validation_loss(net: VRNN, windows: Windows, batch_size: int, seed: int, recon_weight: float = 1.0) -> dict[str, float]:
+def _on_shards(pool: ThreadPoolExecutor, fn: Callable[..., Any], shards: int, *tensors: torch.Tensor) -> list[Any]:
+    """``fn`` on each of up to ``shards`` row-slices of the tensors, in parallel threads (torch
+    ops release the GIL), results in slice order so that summing them is deterministic."""
+    return list(pool.map(fn, *(t.chunk(shards) for t in tensors)))
+
+
+def validation_loss(net: VRNN, windows: Windows, batch_size: int, seed: int, recon_weight: float = 1.0,
+                    pool: ThreadPoolExecutor | None = None, shards: int = 1) -> dict[str, float]:
     """Negative ELBO (beta = 1) per real step on fixed noise, and its two parts (the
     reconstruction already weighted)."""
     gen = torch.Generator().manual_seed(seed)
+
+    def sums(x: torch.Tensor, mask: torch.Tensor, noise: torch.Tensor) -> tuple[float, float]:
+        with torch.no_grad():  # grad mode is per thread: the pool's threads need it set
+            r, k = net.elbo_terms(x, mask, noise)
+        return float(r.sum()), float(k.sum())
+
     recon = kl = steps = 0.0
     for idx in _batches(len(windows), batch_size):
         x, mask = torch.from_numpy(windows.x[idx]), torch.from_numpy(windows.mask[idx])
         noise = torch.randn((len(idx), x.shape[1], net.config.z_dim), generator=gen)
-        r, k = net.elbo_terms(x, mask, noise)
-        recon, kl, steps = recon + recon_weight * float(r.sum()), kl + float(k.sum()), steps + float(mask.sum())
+        parts = _on_shards(pool, sums, shards, x, mask, noise) if pool is not None else [sums(x, mask, noise)]
+        for r, k in parts:
+            recon, kl = recon + recon_weight * r, kl + k
+        steps += float(mask.sum())
     return {"loss": (recon + kl) / steps, "recon": recon / steps, "kl": kl / steps}
 
 
@@ -322,13 +352,37 @@ def validation_figure(model: MotionModel, data: TrainData, config: TrainConfig):
 # ----------------------------------------------------------------------------- the loop
 
 
+def batch_gradient(net: VRNN, params: list[torch.nn.Parameter], x: torch.Tensor, mask: torch.Tensor,
+                   noise: torch.Tensor, recon_weight: float, beta: float, pool: ThreadPoolExecutor,
+                   shards: int) -> tuple[float, float, list[torch.Tensor]]:
+    """The batch's summed reconstruction error and KL, and the gradient of its loss
+    (``recon_weight`` * recon + ``beta`` * KL per real step) with respect to ``params``.
+
+    The batch is cut into ``shards`` parts differentiated in parallel threads, one per core
+    (:func:`torch.autograd.grad` per part, so that no gradient accumulates in a racing order;
+    the parts' gradients are summed in order). The recurrence's small matrix products keep
+    one core busy per thread, which torch's own intra-op threads do not manage: see
+    ``benchmarks/bench_training.py``."""
+    n_real = mask.sum()
+
+    def part(x: torch.Tensor, mask: torch.Tensor, noise: torch.Tensor) -> tuple[float, float, tuple]:
+        recon, kl = net.elbo_terms(x, mask, noise)
+        loss = (recon_weight * recon.sum() + beta * kl.sum()) / n_real
+        return float(recon.detach().sum()), float(kl.detach().sum()), torch.autograd.grad(loss, params)
+
+    parts = _on_shards(pool, part, shards, x, mask, noise)
+    grads = [sum(gs[1:], gs[0]) for gs in zip(*(g for _, _, g in parts))]
+    return sum(p[0] for p in parts), sum(p[1] for p in parts), grads
+
+
 def _train_epoch(net: VRNN, opt: torch.optim.Optimizer, windows: Windows, config: TrainConfig,
                  rng: np.random.Generator, gen: torch.Generator, step: int, total_steps: int, writer: Any,
-                 bar: Callable[..., Any] | None, epoch: int,
+                 bar: Callable[..., Any] | None, epoch: int, pool: ThreadPoolExecutor,
                  after_step: Callable[[], Any] | None = None) -> tuple[list[float], int, float]:
     """One pass over the windows in the order drawn from ``rng``; returns the epoch's mean
     [loss, recon, kl] per real step, the new global step and the last beta."""
     net.train()
+    params = [p for p in net.parameters() if p.requires_grad]
     batches = _batches(len(windows), config.batch_size, rng.permutation(len(windows)))
     if bar is not None:
         batches = bar(batches, desc=f"epoch {epoch + 1}", leave=False, unit="batch")
@@ -339,16 +393,14 @@ def _train_epoch(net: VRNN, opt: torch.optim.Optimizer, windows: Windows, config
         beta = beta_at(step, total_steps, config.beta_cycles, config.beta_ramp)
         x, mask = torch.from_numpy(windows.x[idx]), torch.from_numpy(windows.mask[idx])
         noise = torch.randn((len(idx), x.shape[1], config.model.z_dim), generator=gen)
-        recon, kl = net.elbo_terms(x, mask, noise)
-        n_real = mask.sum()
-        loss = (config.recon_weight * recon.sum() + beta * kl.sum()) / n_real
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), config.grad_clip)
+        r, k, grads = batch_gradient(net, params, x, mask, noise, config.recon_weight, beta, pool, config.shards)
+        for p, g in zip(params, grads):
+            p.grad = g
+        torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
         opt.step()
         if after_step is not None:
             after_step()
-        r, k, n = float(recon.detach().sum()), float(kl.detach().sum()), float(n_real)
+        n = float(mask.sum())
         r *= config.recon_weight
         sums += (r + beta * k, r, k)
         seen += n
@@ -450,6 +502,7 @@ def train(
             f"episodes dropped as too short, {data.info['padded_windows']['train']} windows padded")
 
     writer = SummaryWriter(log_dir=str(run_dir / "tb"), purge_step=step if saved is not None else None)
+    pool = ThreadPoolExecutor(config.shards, thread_name_prefix="cocarry-train")
     started = time.monotonic()
     wall_before = history[-1]["wall_s"] if history else 0.0
     stop_reason = "max_epochs"
@@ -459,10 +512,11 @@ def train(
                 stop_reason = "early_stop"
                 break
             sums, step, beta = _train_epoch(net, opt, data.train, config, rng, gen, step, total_steps, writer,
-                                            tqdm if progress else None, epoch,
+                                            tqdm if progress else None, epoch, pool,
                                             sched.step if cosine else None)
             net.eval()
-            val = validation_loss(net, data.val, config.batch_size, config.seed + 1, config.recon_weight)
+            val = validation_loss(net, data.val, config.batch_size, config.seed + 1, config.recon_weight,
+                                  pool, config.shards)
             model = MotionModel(net)
             futures = sampled_futures_error(model, data, config)
             if not cosine:
@@ -507,5 +561,6 @@ def train(
                 + f"beta {beta:.2f} lr {record['lr']:.2e}  {record['wall_s']:.0f}s" + ("  *" if improved else ""))
     finally:
         writer.close()
+        pool.shutdown()
     return {"run_dir": str(run_dir), "epochs": epoch, "best": best, "stop_reason": stop_reason,
             "wall_s": history[-1]["wall_s"] if history else 0.0, "data": data.info}

@@ -94,8 +94,11 @@ class PController:
     the x, y gains are action units per px, the theta gain action units per rad."""
 
     kp: float | tuple[float, float, float] = DEFAULT_KP
+    heading_limit: float = math.pi  # rad: the heading error is clipped to +-this before the gain
 
     def __post_init__(self) -> None:
+        if not 0.0 < self.heading_limit <= math.pi:
+            raise ValueError(f"PController.heading_limit must be in (0, pi], got {self.heading_limit!r}")
         gains = np.broadcast_to(np.asarray(self.kp, dtype=np.float64), (3,))
         if not np.all(np.isfinite(gains)) or np.any(gains < 0):
             raise ValueError(f"PController.kp must be finite and >= 0, got {self.kp!r}")
@@ -103,7 +106,9 @@ class PController:
 
     def wrench(self, pose: Sequence[float], waypoint: Sequence[float]) -> np.ndarray:
         """Desired team wrench [Fx, Fy, Mz] (action units) to move ``pose`` to ``waypoint``."""
-        return self._gains * pose_error(pose, waypoint)
+        err = pose_error(pose, waypoint)
+        err[2] = min(max(err[2], -self.heading_limit), self.heading_limit)
+        return self._gains * err
 
 
 def _check_role(role: str) -> None:
@@ -246,11 +251,12 @@ class EndController:
         partner_force: ForceSource = "estimate",
         normalize: Normalize = "unit",
         params: TableParams = DEFAULT_PARAMS,
+        heading_limit: float = math.pi,
     ) -> None:
         _check_role(role)
         _scale_for(1.0, normalize)  # validates the mode
         self.role: Role = role
-        self.controller = PController(kp)
+        self.controller = PController(kp, heading_limit)
         self.estimator = PartnerForceEstimator(partner_force, params)
         self.normalize: Normalize = normalize
         self.length = params.length
@@ -278,9 +284,10 @@ class TeamController:
         kp: float | tuple[float, float, float] = DEFAULT_KP,
         normalize: Normalize = "unit",
         params: TableParams = DEFAULT_PARAMS,
+        heading_limit: float = math.pi,
     ) -> None:
         _scale_for(1.0, normalize)
-        self.controller = PController(kp)
+        self.controller = PController(kp, heading_limit)
         self.normalize: Normalize = normalize
         self.length = params.length
 

@@ -49,8 +49,25 @@ it cut closer and argue with its partner about the way round: 35/40 both, 16.45 
 A straight-line progress term (0.15 per px of the candidate's approach to the goal) steered
 into obstacles and round them: 110/120, 17.0 s. Priming the history with the table at rest
 (so the first plans come from a full observation period, as in training) started faster but
-failed more: 109/120, 16.13 s. The tracking gains are the best of those tried: a heading gain
-of 5 or 30 per rad instead of 15 gave 12/15 and 14/15 on the dataset's unseen scenarios.
+failed more: 109/120, 16.13 s.
+
+Why the heading error is capped (``heading_limit``, 0.35 rad). The best of 64 candidates is
+often one that turns the table more than people do: a turn swings an end towards the goal
+(touching the X with any part ends the episode) or away from an obstacle. With no cap the chosen
+plans turned the table 0.52 rad over the 1.5 s lookahead on average (120 sampled unseen
+configurations), the team then turned it 0.19 rad and the dataset's people 0.10 rad. At the
+heading gain of 15 per rad the torque was most of the wrench (|Mz| 9-13 against |F| 5-9 from 0.1
+to 1.5 s), so the robot's full-strength push went largely into turning a table its partner held
+straight, and the team got going and travelled more slowly. Capping the error the controller
+sees at 0.35 rad keeps small corrections as they were and stops extreme plans from taking over
+the push: 112/120 and 15.74 s on those 120 configurations against 113/120 and 16.30 s uncapped
+(paired over the 108 both completed: -0.51 s, SE 0.19), and 42/45 with 16.08 s against 42/45
+with 16.56 s on the dataset's unseen scenarios (seeds 0-2). Charging the candidates for turning
+instead (``rotation_penalty``, per rad turned, in the score) made the plans turn like people
+(0.19 rad) and was as fast, but collided more in the dataset's tight scenarios: at 1 per rad
+114/120 and 15.95 s, and 39/45 on the dataset's unseen scenarios; at 3 per rad 112/120, 15.68 s
+and 11/15 with seed 0. The gains themselves are the best of those tried: a heading gain of 5 or
+30 per rad instead of 15 gave 12/15 and 14/15 on the dataset's unseen scenarios.
 
 Real time. With ``realtime=True`` (the ``vrnn`` partner) ``act`` never starts a planning cycle
 that its measured cost says would end past ``budget_s`` (one 30 Hz frame by default) after
@@ -106,12 +123,14 @@ class PlannerConfig:
     goal_bonus: float = 5.0
     clearance_margin: float = 0.0  # px; steps closer than this to an obstacle or wall are penalised
     clearance_penalty: float = 1.0  # per step at contact (linear down to 0 at the margin)
+    rotation_penalty: float = 0.0  # per rad the candidate turns the table (live steps)
     budget_s: float = FRAME
     realtime: bool = True
     allocation: str = "end"  # "end": own end only; "team": co-planning share
     partner_force: str = "estimate"
     normalize: str = "unit"  # force normalisation (cocarry.planners.control): "unit" or "saturate"
     kp: Any = TRACKING_KP
+    heading_limit: float = 0.35  # rad: the waypoint's heading error is clipped to this (docstring)
     model: str | None = None  # checkpoint file or run directory; None = shipped default
 
     def __post_init__(self) -> None:
@@ -121,16 +140,16 @@ class PlannerConfig:
             raise ValueError("horizon_s, budget_s and temperature must be > 0 and lookahead_s >= 0")
         if not 0.0 <= self.noise_correlation <= 1.0:
             raise ValueError(f"noise_correlation must be in [0, 1], got {self.noise_correlation!r}")
-        if self.clearance_margin < 0 or self.clearance_penalty < 0:
-            raise ValueError(f"clearance_margin and clearance_penalty must be >= 0, got "
-                             f"{self.clearance_margin!r}, {self.clearance_penalty!r}")
+        if self.clearance_margin < 0 or self.clearance_penalty < 0 or self.rotation_penalty < 0:
+            raise ValueError(f"clearance_margin, clearance_penalty and rotation_penalty must be >= 0, got "
+                             f"{self.clearance_margin!r}, {self.clearance_penalty!r}, {self.rotation_penalty!r}")
         if self.allocation not in ("end", "team"):
             raise ValueError(f"allocation must be 'end' or 'team', got {self.allocation!r}")
 
 
 def score_candidates(
     futures: np.ndarray, scenario: Scenario | geometry.PackedScenes, collision_penalty: float, goal_bonus: float,
-    clearance_margin: float = 0.0, clearance_penalty: float = 0.0,
+    clearance_margin: float = 0.0, clearance_penalty: float = 0.0, rotation_penalty: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Scores (N,) of N futures (N, T, 3) and each future's outcome code at its end of
     episode (NONE if it neither collides nor reaches the goal).
@@ -154,6 +173,9 @@ def score_candidates(
     alive = steps[None, :] <= first[:, None]  # the step that ends the episode still counts
     end_code = np.where(first < t, code[np.arange(n), np.minimum(first, t - 1)], geometry.NONE)
     remaining = t - first
+    if rotation_penalty > 0.0:
+        turn = np.abs(np.angle(np.exp(1j * np.diff(futures[..., 2], axis=1, prepend=futures[:, :1, 2]))))
+        reward -= rotation_penalty * turn
     score = (reward * alive).sum(axis=1)
     score += np.where(end_code == geometry.SUCCESS, goal_bonus * remaining, 0.0)
     score -= np.where((end_code == geometry.OBSTACLE) | (end_code == geometry.WALL), collision_penalty * remaining, 0.0)
@@ -189,10 +211,12 @@ class VRNNPlanner:
         self.model = model or shared_model(self.config.model)
         c = self.config
         if c.allocation == "team":
-            self.controller: EndController | TeamController = TeamController(c.kp, c.normalize)
+            self.controller: EndController | TeamController = TeamController(
+                c.kp, c.normalize, heading_limit=c.heading_limit)
             self.wants_partner_force = False
         else:
-            self.controller = EndController(role, c.kp, c.partner_force, c.normalize)
+            self.controller = EndController(role, c.kp, c.partner_force, c.normalize,
+                                            heading_limit=c.heading_limit)
             self.wants_partner_force = self.controller.wants_partner_force
         k = self.model.frame_skip
         self.horizon = max(1, round(c.horizon_s / (FRAME * k)))
@@ -245,7 +269,7 @@ class VRNNPlanner:
         noise *= np.float32(c.temperature)
         futures = self._state.rollout(c.n_candidates, self.horizon, noise=noise)
         scores, _ = score_candidates(futures, self._packed, c.collision_penalty, c.goal_bonus,
-                                     c.clearance_margin, c.clearance_penalty)
+                                     c.clearance_margin, c.clearance_penalty, c.rotation_penalty)
         best = int(np.argmax(scores))
         self._plan, self._plan_frame = futures[best], frame
         took = time.perf_counter() - start

@@ -32,8 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, help="override the seed")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
     p.add_argument("--threads", type=int, default=1,
-                   help="torch threads (default 1: on 2 cores these small ops lose more to thread "
-                        "hand-offs than they gain)")
+                   help="torch intra-op threads per shard (default 1: the config's 'shards' already runs "
+                        "one thread per core, which these small matrix products use better)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the final summary as JSON")
     p.add_argument("--print-config", action="store_true", help="print the default configuration and exit")

@@ -1,0 +1,91 @@
+"""VRNN training throughput: milliseconds of one optimiser step per training window.
+
+What issue #4's "plateau within 10 minutes on 2 cores" depends on. Each row times the whole
+step (forward over the T = 120 window, backward, gradient clipping, Adam) of the default
+architecture on synthetic windows (the cost does not depend on the values):
+
+- ``bs64_1thread``: batch 64 on one thread, how the ``fast`` preset was first timed;
+- ``bs64_shards2``: the preset's batch 64 in two shards (what it runs now);
+- ``bs128_torch2``: batch 128, one shard, torch's two intra-op threads;
+- ``bs128_shards2``: batch 128 in two shards on two threads (the default ``shards: 2``, see
+  :func:`cocarry.models.training.batch_gradient`);
+- ``bs256_shards2``: the same at batch 256.
+
+``ms_per_window`` is the median step time over the batch size; ``epoch_s_default_data`` what
+that makes one epoch of the default dataset's 4250 training windows (validation not counted).
+The machine may be shared: repeat, look at the medians.
+
+    python benchmarks/bench_training.py [--json] [--repeats N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import torch
+
+from cocarry.models.training import batch_gradient
+from cocarry.models.vrnn import VRNN, VRNNConfig
+
+DEFAULT_TRAIN_WINDOWS = 4250
+VARIANTS = {  # name: (batch size, shards, torch intra-op threads)
+    "bs64_1thread": (64, 1, 1),
+    "bs64_shards2": (64, 2, 1),
+    "bs128_torch2": (128, 1, 2),
+    "bs128_shards2": (128, 2, 1),
+    "bs256_shards2": (256, 2, 1),
+}
+
+
+def time_steps(batch: int, shards: int, threads: int, repeats: int) -> dict[str, float]:
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    config = VRNNConfig()
+    net = VRNN(config)
+    params = list(net.parameters())
+    opt = torch.optim.Adam(params, lr=1e-3)
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn((batch, config.length, config.x_dim), generator=gen)
+    mask = torch.ones((batch, config.length))
+    times = []
+    with ThreadPoolExecutor(shards) as pool:
+        for i in range(repeats + 1):  # the first step warms up
+            noise = torch.randn((batch, config.length, config.z_dim), generator=gen)
+            t0 = time.perf_counter()
+            _, _, grads = batch_gradient(net, params, x, mask, noise, 40.0, 1.0, pool, shards)
+            for p, g in zip(params, grads):
+                p.grad = g
+            torch.nn.utils.clip_grad_norm_(params, 1.0)
+            opt.step()
+            if i:
+                times.append(time.perf_counter() - t0)
+    step_ms = float(np.median(times) * 1e3)
+    return {"batch": batch, "shards": shards, "torch_threads": threads, "step_ms": step_ms,
+            "ms_per_window": step_ms / batch, "epoch_s_default_data": step_ms / batch * DEFAULT_TRAIN_WINDOWS / 1e3,
+            "repeats": repeats}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--json", action="store_true", help="print JSON only")
+    parser.add_argument("--repeats", type=int, default=8, help="timed steps per variant")
+    args = parser.parse_args()
+    rows = {name: time_steps(*spec, args.repeats) for name, spec in VARIANTS.items()}
+    base = rows["bs64_1thread"]["ms_per_window"]
+    for row in rows.values():
+        row["speedup"] = base / row["ms_per_window"]
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return
+    print(f"{'variant':16s} {'step ms':>8s} {'ms/window':>10s} {'epoch s':>8s} {'speed-up':>9s}")
+    for name, row in rows.items():
+        print(f"{name:16s} {row['step_ms']:8.0f} {row['ms_per_window']:10.2f} {row['epoch_s_default_data']:8.1f}"
+              f" {row['speedup']:8.2f}x")
+
+
+if __name__ == "__main__":
+    main()
