@@ -7,7 +7,7 @@ import torch
 from cocarry.models.motion import MotionModel
 from cocarry.models.vrnn import VRNN, VRNNConfig
 from cocarry.partners.protocol import PartnerError, make_partner, observation
-from cocarry.planners.vrnn_planner import PlannerConfig, VRNNPlanner, score_candidates
+from cocarry.planners.vrnn_planner import PlannerConfig, VRNNPlanner, plan_deviation, score_candidates
 from cocarry.sim import geometry
 from cocarry.sim.scenario import Scenario
 
@@ -66,6 +66,16 @@ def test_rotation_penalty_charges_each_radian_turned_even_across_the_wrap():
     charged, _ = score_candidates(futures, SC, 5.0, 5.0, rotation_penalty=2.0)
     assert charged[0] == pytest.approx(plain[0])
     assert charged[1] == pytest.approx(plain[1] - 2.0 * 0.6)
+
+
+def test_plan_deviation_compares_the_overlap_with_the_rest_of_the_tracked_plan():
+    plan = straight(150.0, x_end=900.0, n=60)
+    on_track = plan[3:]  # the same path, 3 steps on
+    beside = on_track + [0.0, 12.0, 0.0]
+    dev = plan_deviation(np.stack([on_track, beside, plan[:57]]), plan, elapsed=3)
+    assert dev[:2] == pytest.approx([0.0, 12.0])
+    assert dev[2] == pytest.approx(3 * (900 - 320) / 59)  # the stale plan lags 3 steps of 9.8 px
+    assert plan_deviation(np.stack([on_track]), plan, elapsed=60).tolist() == [0.0]
 
 
 def obs_at(step: int, pose, last=(0.0, 0.0)) -> dict:

@@ -13,7 +13,8 @@ Every ``plan_every`` frames the planner
    each future, minus ``collision_penalty`` for every step from the first one at which the
    table would touch an obstacle or a wall, plus ``goal_bonus`` for every step from the first
    one at which it would touch the goal (steps after either end of the episode do not earn
-   reward),
+   reward), minus ``consistency`` times each candidate's mean distance (px) from the plan
+   being tracked (:func:`plan_deviation`),
 4. takes the best and tracks it: the waypoint ``lookahead_s`` ahead on the chosen future goes
    through the proportional controller to a team wrench, and the robot's share is the
    grasp-matrix allocation after subtracting the partner's force, sensed or estimated
@@ -68,6 +69,15 @@ instead (``rotation_penalty``, per rad turned, in the score) made the plans turn
 114/120 and 15.95 s, and 39/45 on the dataset's unseen scenarios; at 3 per rad 112/120, 15.68 s
 and 11/15 with seed 0. The gains themselves are the best of those tried: a heading gain of 5 or
 30 per rad instead of 15 gave 12/15 and 14/15 on the dataset's unseen scenarios.
+
+Why a consistency cost (``consistency``, 0.1 per px). Each cycle draws fresh candidates, so the
+best of them can lie on another way round an obstacle than the plan the robot is tracking, and
+the robot would switch while its partner has committed to the first. Charging each candidate for
+its mean distance from the rest of the tracked plan keeps the robot on one way round unless
+another scores clearly better. With the heading limit, on the 120 sampled unseen configurations:
+116/120 and 15.80 s against 112/120 and 15.74 s without it (paired over the 110 both completed:
+-0.17 s, SE 0.14); on the dataset's unseen scenarios (seeds 0-2) 44/45 and 16.21 s against 42/45
+and 16.08 s. At 0.03 per px: 41/45 and 16.02 s there.
 
 Real time. With ``realtime=True`` (the ``vrnn`` partner) ``act`` never starts a planning cycle
 that its measured cost says would end past ``budget_s`` (one 30 Hz frame by default) after
@@ -124,6 +134,7 @@ class PlannerConfig:
     clearance_margin: float = 0.0  # px; steps closer than this to an obstacle or wall are penalised
     clearance_penalty: float = 1.0  # per step at contact (linear down to 0 at the margin)
     rotation_penalty: float = 0.0  # per rad the candidate turns the table (live steps)
+    consistency: float = 0.1  # per px of mean distance from the plan being tracked (docstring)
     budget_s: float = FRAME
     realtime: bool = True
     allocation: str = "end"  # "end": own end only; "team": co-planning share
@@ -140,9 +151,10 @@ class PlannerConfig:
             raise ValueError("horizon_s, budget_s and temperature must be > 0 and lookahead_s >= 0")
         if not 0.0 <= self.noise_correlation <= 1.0:
             raise ValueError(f"noise_correlation must be in [0, 1], got {self.noise_correlation!r}")
-        if self.clearance_margin < 0 or self.clearance_penalty < 0 or self.rotation_penalty < 0:
-            raise ValueError(f"clearance_margin, clearance_penalty and rotation_penalty must be >= 0, got "
-                             f"{self.clearance_margin!r}, {self.clearance_penalty!r}, {self.rotation_penalty!r}")
+        costs = {k: getattr(self, k) for k in ("clearance_margin", "clearance_penalty", "rotation_penalty",
+                                               "consistency")}
+        if any(v < 0 for v in costs.values()):
+            raise ValueError(f"{', '.join(costs)} must be >= 0, got {costs}")
         if self.allocation not in ("end", "team"):
             raise ValueError(f"allocation must be 'end' or 'team', got {self.allocation!r}")
 
@@ -180,6 +192,16 @@ def score_candidates(
     score += np.where(end_code == geometry.SUCCESS, goal_bonus * remaining, 0.0)
     score -= np.where((end_code == geometry.OBSTACLE) | (end_code == geometry.WALL), collision_penalty * remaining, 0.0)
     return score, end_code
+
+
+def plan_deviation(futures: np.ndarray, plan: np.ndarray, elapsed: int) -> np.ndarray:
+    """Mean distance (px) of each future (N, T, 3) from the rest of ``plan`` (T, 3), the plan
+    made ``elapsed`` model steps ago, over the steps both cover (0 if none)."""
+    rest = plan[elapsed:, :2]
+    n = min(len(rest), futures.shape[1])
+    if n == 0:
+        return np.zeros(len(futures))
+    return np.hypot(*(futures[:, :n, :2] - rest[None, :n]).transpose(2, 0, 1)).mean(axis=1)
 
 
 @dataclass
@@ -270,6 +292,8 @@ class VRNNPlanner:
         futures = self._state.rollout(c.n_candidates, self.horizon, noise=noise)
         scores, _ = score_candidates(futures, self._packed, c.collision_penalty, c.goal_bonus,
                                      c.clearance_margin, c.clearance_penalty, c.rotation_penalty)
+        if c.consistency > 0.0 and self._plan is not None:
+            scores -= c.consistency * plan_deviation(futures, self._plan, (frame - self._plan_frame) // self.model.frame_skip)
         best = int(np.argmax(scores))
         self._plan, self._plan_frame = futures[best], frame
         took = time.perf_counter() - start
