@@ -293,7 +293,8 @@ class VRNNPlanner:
         scores, _ = score_candidates(futures, self._packed, c.collision_penalty, c.goal_bonus,
                                      c.clearance_margin, c.clearance_penalty, c.rotation_penalty)
         if c.consistency > 0.0 and self._plan is not None:
-            scores -= c.consistency * plan_deviation(futures, self._plan, (frame - self._plan_frame) // self.model.frame_skip)
+            elapsed = (frame - self._plan_frame) // self.model.frame_skip
+            scores -= c.consistency * plan_deviation(futures, self._plan, elapsed)
         best = int(np.argmax(scores))
         self._plan, self._plan_frame = futures[best], frame
         took = time.perf_counter() - start
