@@ -105,7 +105,7 @@ from cocarry.models.motion import MotionModel
 from cocarry.sim import geometry
 from cocarry.sim.scenario import Scenario
 
-from .control import EndController, TeamController
+from .control import EndController, TeamController, wrap_to_pi
 from .rrt import TRACKING_KP
 
 FRAME = 1.0 / 30.0
@@ -186,7 +186,7 @@ def score_candidates(
     end_code = np.where(first < t, code[np.arange(n), np.minimum(first, t - 1)], geometry.NONE)
     remaining = t - first
     if rotation_penalty > 0.0:
-        turn = np.abs(np.angle(np.exp(1j * np.diff(futures[..., 2], axis=1, prepend=futures[:, :1, 2]))))
+        turn = np.abs(wrap_to_pi(np.diff(futures[..., 2], axis=1, prepend=futures[:, :1, 2])))
         reward -= rotation_penalty * turn
     score = (reward * alive).sum(axis=1)
     score += np.where(end_code == geometry.SUCCESS, goal_bonus * remaining, 0.0)
