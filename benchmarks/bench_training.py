@@ -4,16 +4,21 @@ What issue #4's "plateau within 10 minutes on 2 cores" depends on. Each row time
 step (forward over the T = 120 window, backward, gradient clipping, Adam) of the default
 architecture on synthetic windows (the cost does not depend on the values):
 
-- ``bs64_1thread``: batch 64 on one thread, how the ``fast`` preset was first timed;
-- ``bs64_shards2``: the preset's batch 64 in two shards (what it runs now);
+- ``bs64_1thread``: batch 64 on one thread;
+- ``bs64_shards2``: batch 64 in two shards on two threads (the default ``shards: 2``, see
+  :func:`cocarry.models.training.batch_gradient`): what ``cocarry train`` runs;
 - ``bs128_torch2``: batch 128, one shard, torch's two intra-op threads;
-- ``bs128_shards2``: batch 128 in two shards on two threads (the default ``shards: 2``, see
-  :func:`cocarry.models.training.batch_gradient`);
-- ``bs256_shards2``: the same at batch 256.
+- ``bs128_shards2``, ``bs256_shards2``: larger batches in two shards.
 
 ``ms_per_window`` is the median step time over the batch size; ``epoch_s_default_data`` what
 that makes one epoch of the default dataset's 4250 training windows (validation not counted).
 The machine may be shared: repeat, look at the medians.
+
+Measured on this project's 2-core machine with the numba recurrence
+(:mod:`cocarry.models.recurrence`), against autograd through the same loop before it:
+bs64_1thread 3.5 ms per window (7.1 before), bs64_shards2 1.9 (6.6), bs128_shards2 1.8 (4.2).
+Targets: bs64_shards2 at most 2.5 ms per window (an epoch of the default dataset in about
+10 s, so that the ``fast`` preset's 56 epochs fit in 10 minutes with validation).
 
     python benchmarks/bench_training.py [--json] [--repeats N]
 """

@@ -95,7 +95,7 @@ def test_config_yaml_documents_and_round_trips_the_defaults(tmp_path):
 def test_packaged_preset_loads_by_name_and_a_missing_file_names_the_presets(tmp_path, monkeypatch):
     assert "fast" in presets()
     fast = load_config("fast")
-    assert (fast.lr, fast.lr_schedule, fast.epochs, fast.beta_cycles, fast.recon_weight) == (4e-3, "cosine", 16, 2, 40.0)
+    assert (fast.lr, fast.lr_schedule, fast.epochs, fast.beta_cycles, fast.recon_weight) == (4e-3, "cosine", 56, 2, 40.0)
     assert fast.model == TrainConfig().model and fast.batch_size == TrainConfig().batch_size
     monkeypatch.chdir(tmp_path)
     (tmp_path / "fast").write_text("epochs: 3\n")  # a file of that name wins over the preset
@@ -161,6 +161,7 @@ def test_batch_gradient_on_shards_is_the_whole_batch_gradient(shards):
     ((10.0 * recon.sum() + 0.3 * kl.sum()) / mask.sum()).backward()
     with ThreadPoolExecutor(shards) as pool:
         r, k, grads = batch_gradient(net, params, x, mask, noise, 10.0, 0.3, pool, shards)
+    recon, kl = recon.detach(), kl.detach()
     assert (r, k) == (pytest.approx(float(recon.sum()), rel=1e-5), pytest.approx(float(kl.sum()), rel=1e-5))
     for p, g in zip(params, grads):
         assert torch.allclose(g, p.grad, rtol=1e-4, atol=1e-6)

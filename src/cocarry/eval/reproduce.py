@@ -4,7 +4,7 @@ Steps (each timed, each writing JSON under ``OUT``):
 
 1. the default synthetic dataset (built, or resumed, in ``--data``; ``OUT/dataset`` by default),
 2. the motion model: the checkpoint shipped with cocarry, or one trained now (``--train``,
-   with the ``fast`` preset of :mod:`cocarry.models.training`, about 10 minutes on 2 cores),
+   with the ``fast`` preset of :mod:`cocarry.models.training`, about 9 minutes on 2 cores),
 3. Table I: plans against ground truth (no human in the loop), centralized RRT vs VRNN, on the
    ``test_holdout`` and ``unseen_map`` splits (:mod:`cocarry.eval.plans`),
 4. Table II: success rate and time to completion with a human partner, Dec-RRT vs VRNN, on the

@@ -21,28 +21,24 @@ schedule over the whole run (``beta_cycles`` cycles, rising from 0 to 1 over the
 loss is the same with beta = 1 (the negative ELBO, comparable across epochs) on fixed noise;
 it drives the learning-rate plateau schedule, early stopping and the choice of ``best.pt``.
 ``lr_schedule: cosine`` replaces the plateau schedule by a per-batch cosine decay to
-``lr_floor * lr``: a short run then ends annealed (flat). On the default dataset 16
-epochs at lr 4e-3 that way (about 9 minutes) reached 4.39, but planned worse than the shipped
-paper-schedule model (31 against 38 of 40 unseen-map episodes): it ended with a KL of 1.0 per
-step against the shipped model's 1.5, carrying less of the team's intent in the latent. The
-packaged preset ``fast`` (``load_config("fast")``, ``presets/fast.yaml``) adds
-``recon_weight: 40``, which keeps the KL near 3, and plans about as well as the shipped model
-after 9.4 minutes of training: 115 against 113 of 120 sampled unseen-map episodes, 38 against
-42 of the dataset's 15 unseen scenarios run with three seeds. It is not at the plateau: the
-same schedule over 32 epochs ends 24 % lower. The defaults stay the paper's.
+``lr_floor * lr``: a run then ends annealed (flat). At the default ``recon_weight`` short
+runs that way ended with a KL of about 1.0 per step against the shipped model's 1.5 and
+planned worse (31 against 38 of 40 unseen-map episodes); ``recon_weight: 40`` keeps the KL
+near 2.5. The packaged preset ``fast`` (``load_config("fast")``, ``presets/fast.yaml``) is that:
+56 epochs at lr 4e-3, which on the default dataset reach the validation plateau in 513 s on 2
+cores (best 7.50; the same schedule over 112 epochs reaches 7.33, 2 % lower;
+``docs/training_plateau.png``). The defaults stay the paper's.
 
-Throughput and the plateau. Each batch runs in ``shards`` parts on as many threads
-(:func:`batch_gradient`): on 2 cores, batch 128 in two shards costs 4.2 ms per window against
-7.1 ms for batch 64 on one thread (``benchmarks/bench_training.py``). Progress follows the
-number of optimiser steps more than the windows seen: at batch 128 and lr 4e-3, 28 epochs (594
-s) ended at 13.6, worse than the preset; at lr 8e-3 they ended at 9.53 in 574 s, what the
-preset's schedule stretched to 32 epochs reached in 1127 s (batch 256 at lr 1.2e-2, stopped
-after 10 epochs, was behind the lr 8e-3 run at equal wall time). The same batch-128 schedule
-over 56 epochs levels off at 7.2-7.5 from epoch 42 on, about 14 minutes at that run's 20.5 s per
-epoch, so a 10-minute run still ends some 30 % above the plateau
-(``docs/training_plateau.png``). That 10-minute model planned worse than the preset (107 against
-115 of the 120 sampled unseen-map episodes, KL 1.9 against 3.0 per step), so the preset keeps
-its schedule.
+Throughput. The recurrence runs in numba kernels with a hand-written backward pass
+(:mod:`.recurrence`), and each batch in ``shards`` parts on as many threads
+(:func:`batch_gradient`): a step on 64 windows takes 121 ms on 2 cores against 423 ms with
+autograd through the same loop (``benchmarks/bench_training.py``). The paper's settings over
+40 epochs, the shipped checkpoint's run, now take 386 s instead of 1606 s.
+
+Validation loss and planning. Models of equal validation loss plan very differently: the
+shipped settings run again (new float rounding, best 4.07 against the shipped 4.05) succeeded
+in 94 of 120 sampled unseen-map episodes, the shipped checkpoint in 116; the ``fast`` preset's
+model in 109. Compare checkpoints by planning with them (``cocarry eval hil``).
 
 Determinism: the weights are initialised after ``torch.manual_seed(seed)``, the batch order
 comes from a numpy Generator and the posterior noise from a torch Generator, both seeded from
@@ -360,9 +356,9 @@ def batch_gradient(net: VRNN, params: list[torch.nn.Parameter], x: torch.Tensor,
 
     The batch is cut into ``shards`` parts differentiated in parallel threads, one per core
     (:func:`torch.autograd.grad` per part, so that no gradient accumulates in a racing order;
-    the parts' gradients are summed in order). The recurrence's small matrix products keep
-    one core busy per thread, which torch's own intra-op threads do not manage: see
-    ``benchmarks/bench_training.py``."""
+    the parts' gradients are summed in order). The recurrence's kernels release the GIL, so
+    each thread keeps a core busy; torch's own intra-op threads gain far less on these small
+    products (``benchmarks/bench_training.py``)."""
     n_real = mask.sum()
 
     def part(x: torch.Tensor, mask: torch.Tensor, noise: torch.Tensor) -> tuple[float, float, tuple]:

@@ -21,9 +21,10 @@ features (:mod:`.features`), standardised:
 Training is teacher-forced over whole windows (the per-step ELBO: weighted squared error of
 the standardised target plus beta times KL(q || p), see :mod:`.training`; in residual form
 the first step of a window, whose previous change is not in the window, only provides
-context). Prediction encodes the observed history with the posterior (its mean, so the
-context is deterministic) and then rolls out from the prior, decoding a change, integrating
-the pose and recomputing that pose's ego features each step.
+context); its sequential part, posterior to GRU, runs in the kernels of :mod:`.recurrence`,
+the rest on the whole window at once. Prediction encodes the observed history with the
+posterior (its mean, so the context is deterministic) and then rolls out from the prior,
+decoding a change, integrating the pose and recomputing that pose's ego features each step.
 
 The module also holds the feature and target standardisation (buffers fitted on the training
 split), so a checkpoint's ``state_dict`` carries them.
@@ -39,6 +40,7 @@ import torch
 from torch import nn
 
 from . import features as feat
+from . import recurrence
 
 
 @dataclass(frozen=True)
@@ -161,50 +163,23 @@ class VRNN(nn.Module):
         :meth:`targets`), ``noise``: standard normal (B, T, z) for the reparameterised
         posterior samples."""
         e = self.config.embed_hidden
-        xn = (x - self.x_mean) / self.x_std
-        yn = (self.targets(x) - self.y_mean) / self.y_std
+        # time-major: the recurrence reads one contiguous (B, .) slice per step
+        xn = ((x - self.x_mean) / self.x_std).transpose(0, 1)
+        yn = ((self.targets(x) - self.y_mean) / self.y_std).transpose(0, 1)
         px = self.phi_x(xn)
         # the parts of the encoder's and the first GRU layer's input products that depend on
         # x only are computed for the whole window at once, outside the recurrence
-        enc_w, cell = self.enc[0].weight, self.rnn[0]
-        enc_x = nn.functional.linear(px, enc_w[:, :e], self.enc[0].bias)
-        gru_x = nn.functional.linear(px, cell.weight_ih[:, :e], cell.bias_ih)
-        h = self.zero_state(x.shape[0])
-        tops, pzs, mus, lvs = [], [], [], []
-        # unbind, not x[:, t]: each slice's backward would fill a whole-window gradient
-        for enc_t, gru_t, eps_t in zip(enc_x.unbind(1), gru_x.unbind(1), noise.unbind(1)):
-            e1 = torch.relu(enc_t + h[-1] @ enc_w[:, e:].T)
-            mu, lv = self.enc_head(self.enc[3](self.enc[2](e1))).chunk(2, dim=-1)
-            pz = self.phi_z(mu + (0.5 * lv).exp() * eps_t)
-            tops.append(h[-1])
-            pzs.append(pz)
-            mus.append(mu)
-            lvs.append(lv)
-            h = self._recur_split(h, gru_t + pz @ cell.weight_ih[:, e:].T)
+        enc_x = nn.functional.linear(px, self.enc[0].weight[:, :e], self.enc[0].bias)
+        gru_x = nn.functional.linear(px, self.rnn[0].weight_ih[:, :e], self.rnn[0].bias_ih)
+        win = recurrence.run(enc_x, gru_x, noise.transpose(0, 1).contiguous(), recurrence.weights(self))
         # prior and decoder depend on no later step: run them on the whole window at once
-        h_prev, pz_all = torch.stack(tops, 1), torch.stack(pzs, 1)
-        mu_p, lv_p = self.prior_dist(h_prev)
-        recon = ((self.decode(pz_all, h_prev) - yn) ** 2).sum(-1)
-        kl = gaussian_kl(torch.stack(mus, 1), torch.stack(lvs, 1), mu_p, lv_p)
+        mu_p, lv_p = self.prior_dist(win.tops)
+        recon = ((self.decode(win.pz, win.tops) - yn) ** 2).sum(-1).t()
+        kl = gaussian_kl(win.mu, win.lv, mu_p, lv_p).t()
         recon_mask = mask.clone()
         if self.config.residual:
             recon_mask[:, 0] = 0.0
         return recon * recon_mask, kl * mask
-
-    def _recur_split(self, h: list[torch.Tensor], gates_in: torch.Tensor) -> list[torch.Tensor]:
-        """:meth:`recur` given the first layer's input-gate pre-activations (with bias)."""
-        cell, h0 = self.rnn[0], h[0]
-        gh = nn.functional.linear(h0, cell.weight_hh, cell.bias_hh)
-        r = self.config.rnn_hidden
-        rz = torch.sigmoid(gates_in[:, : 2 * r] + gh[:, : 2 * r])
-        reset, update = rz[:, :r], rz[:, r:]
-        new = torch.tanh(gates_in[:, 2 * r:] + reset * gh[:, 2 * r:])
-        inp = (1.0 - update) * new + update * h0
-        out = [inp]
-        for cell, h_l in zip(self.rnn[1:], h[1:]):
-            inp = cell(inp, h_l)
-            out.append(inp)
-        return out
 
     # -- prediction (reference implementation; see fast.py for the planner's path) ----------
 

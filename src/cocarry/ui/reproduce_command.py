@@ -17,7 +17,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("results/reproduce"), help="output directory")
     p.add_argument("--data", type=Path, default=None, help="dataset directory (default: OUT/dataset; built if missing)")
     p.add_argument("--model", default=None, help="checkpoint or run directory (default: the shipped checkpoint)")
-    p.add_argument("--train", action="store_true", help="train a new model on the dataset first (the 'fast' preset: about 10 minutes)")
+    p.add_argument("--train", action="store_true", help="train a new model on the dataset first (the 'fast' preset: about 9 minutes on 2 cores)")
     p.add_argument("--quick", action="store_true", help="tiny sizes (a smoke test; minutes become seconds)")
     p.add_argument("--seed", type=int, default=0, help="seed of every random choice (default: 0)")
     p.add_argument("--workers", type=int, default=2, help="worker processes (default: 2)")

@@ -26,8 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, help="dataset directory (train/ and val/ splits)")
     p.add_argument("--out", type=Path, help="run directory")
-    p.add_argument("--config", help="YAML configuration file, or the name of a packaged one: 'fast' (a 10-minute "
-                                    "schedule); missing keys keep their defaults")
+    p.add_argument("--config", help="YAML configuration file, or the name of a packaged one: 'fast' (reaches the "
+                                    "validation plateau in about 9 minutes); missing keys keep their defaults")
     p.add_argument("--epochs", type=int, help="override the maximum number of epochs")
     p.add_argument("--seed", type=int, help="override the seed")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")

@@ -1,14 +1,15 @@
-"""The fast path's matmul kernel (LLVM-IR register tiles with raw pointer arithmetic): every
-tile width and row remainder, views, in-place accumulation, and the argument checks that
-stand in for bounds checks. The rollout itself is compared with the torch model in
-test_vrnn.py."""
+"""The numba matmul kernel shared by the rollouts and the training recurrence (LLVM-IR register
+tiles with raw pointer arithmetic): every tile width and row remainder, views, in-place
+accumulation, and the argument checks that stand in for bounds checks. The rollout itself is
+compared with the torch model in test_vrnn.py, the recurrence with autograd in
+test_recurrence.py."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from cocarry.models.fast import _matmul
+from cocarry.models.kernels import matmul
 
 F32 = np.float32
 
@@ -18,9 +19,9 @@ def test_matmul_small_case_by_hand():
     w = np.array([[1, 0, 2], [0, 1, -1]], F32)
     b = np.array([0.5, 0, -1], F32)
     out = np.empty((2, 3), F32)
-    _matmul(a, w, b, out, False)
+    matmul(a, w, b, out, False)
     assert out.tolist() == [[1.5, 2, -1], [3.5, -4, 9]]
-    _matmul(a, w, b, out, True)
+    matmul(a, w, b, out, True)
     assert out.tolist() == [[1.5, 2, 0], [3.5, 0, 9]]
 
 
@@ -33,7 +34,7 @@ def test_matmul_equals_numpy(n, k, m):
     w = rng.standard_normal((k, m)).astype(F32)
     b = rng.standard_normal(m).astype(F32)
     out = np.full((n, m), np.nan, F32)
-    _matmul(a, w, b, out, True)
+    matmul(a, w, b, out, True)
     assert out == pytest.approx(np.maximum(a.astype(float) @ w + b, 0), abs=1e-5)
 
 
@@ -44,7 +45,7 @@ def test_matmul_on_views_accumulates_in_place():
     big_out = rng.standard_normal((9, 60)).astype(F32)
     a, w, out = big_a[:, 2:22:2], big_w[:-2, 3:40], big_out[:, 5:42]  # strided a; w, out: column blocks
     before, untouched = out.copy(), big_out.copy()
-    _matmul(a, w, out, out, False)  # out += a @ w
+    matmul(a, w, out, out, False)  # out += a @ w
     assert out == pytest.approx(before + a.astype(float) @ w, abs=1e-5)
     untouched[:, 5:42] = out
     assert np.array_equal(big_out, untouched)  # nothing outside the view is written
@@ -54,6 +55,6 @@ def test_matmul_rejects_mismatched_or_strided_arguments():
     a, w, b, out = np.ones((4, 3), F32), np.ones((3, 8), F32), np.ones(8, F32), np.ones((4, 8), F32)
     for args in [(a[:3], w, b, out), (a, w[:2], b, out), (a, w, b[:7], out), (a, w, np.ones((3, 8), F32), out)]:
         with pytest.raises(ValueError, match="shapes"):
-            _matmul(*args, False)
+            matmul(*args, False)
     with pytest.raises(ValueError, match="unit column strides"):
-        _matmul(a, np.ones((3, 16), F32)[:, ::2], b, out, False)
+        matmul(a, np.ones((3, 16), F32)[:, ::2], b, out, False)

@@ -1,0 +1,185 @@
+"""numba building blocks shared by the planner's rollouts (:mod:`.fast`) and the training
+recurrence (:mod:`.recurrence`): a register-tiled float32 matrix product written in LLVM IR,
+and vectorisable tanh and sigmoid. Every kernel is compiled with ``nogil``, so that threads
+running them share no lock: what lets a rollout, or a training batch, use both cores.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.core import cgutils
+from numba.core.errors import TypingError
+from numba.extending import intrinsic, overload
+
+# Hand-written kernels instead of BLAS: at these sizes (32 rows x 64 x 192) a call into BLAS costs
+# about as much as the product, and OpenBLAS called from numba's worker threads fights them for
+# the cores. error_model="numpy" drops Python's zero-division checks, which otherwise keep LLVM
+# from vectorising any loop that divides.
+
+JIT = dict(cache=True, nogil=True, fastmath=True, error_model="numpy")
+ZERO = np.float32(0.0)
+
+# --- the matmul micro-kernel
+#
+# LLVM does not keep a tile of outputs in registers across a loop over k when the tile lives in
+# an array: it cannot prove that the weight loads do not alias the output stores, so it
+# reloads and stores the outputs every k-step, and with 2 rows x 4 k per pass the loop-based
+# kernel this replaces reached 24-29 GFLOP/s (4 rows x 4 k: 23-36, by shape). Written in
+# numba, scalar accumulators were vectorised along k instead (gathers, 4-8 GFLOP/s). The tile
+# is therefore written in LLVM IR: e.g. 4 rows x 16 columns of outputs as eight 8-float vectors
+# in registers; per k it loads 16 weights (two vectors), broadcasts 4 inputs and issues 8
+# vector FMAs (vfmadd231ps ymm), and it stores the tile once. Measured here, one core, 32 rows:
+# 42-44 GFLOP/s on 64 x 64, 64 x 128, 64 x 192 and 128 x 128 weights, 30-33 on the narrow ones
+# (12 or 4 columns, 6 or 8 inputs), against a ceiling of ~46.
+
+_F32 = ir.FloatType()
+
+
+def _address(builder, arr, ndim, row, col):
+    """The address (an integer) of arr[row, col], byte strides; a 1-d arr is one row repeated."""
+    strides = cgutils.unpack_tuple(builder, arr.strides, ndim)
+    offset = builder.mul(col, strides[-1])
+    if ndim == 2:
+        offset = builder.add(offset, builder.mul(row, strides[0]))
+    return builder.add(builder.ptrtoint(arr.data, cgutils.intp_t), offset)
+
+
+def _emit_tile(builder, arrays, ndims, i, j, rows, width, k_dim, relu):
+    """IR for out[i:i+rows, j:j+width] = init[i:i+rows, j:j+width] + a[i:i+rows] @ w[:, j:j+width],
+    ReLU'd if ``relu`` (an i1); ``arrays`` = (a, w, init, out), width 16, 8 or 4."""
+    a, w, init, out = arrays
+    lanes = min(width, 8)
+    vec = ir.VectorType(_F32, lanes)
+    vptr, fptr = vec.as_pointer(), _F32.as_pointer()
+    fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec] * 3), f"llvm.fma.v{lanes}f32")
+    cols = [builder.add(j, cgutils.intp_t(v * lanes)) for v in range(width // lanes)]
+    rws = [builder.add(i, cgutils.intp_t(r)) for r in range(rows)]
+    acc = [[cgutils.alloca_once(builder, vec) for _ in cols] for _ in rws]  # promoted to registers
+    for r, row in enumerate(rws):
+        for v, col in enumerate(cols):
+            builder.store(builder.load(builder.inttoptr(_address(builder, init, ndims[2], row, col), vptr), align=4),
+                          acc[r][v])
+    undef = ir.Constant(vec, ir.Undefined)
+    splat = ir.Constant(ir.VectorType(ir.IntType(32), lanes), [0] * lanes)
+    with cgutils.for_range(builder, k_dim) as loop:
+        wk = [builder.load(builder.inttoptr(_address(builder, w, 2, loop.index, col), vptr), align=4) for col in cols]
+        for r, row in enumerate(rws):
+            x = builder.load(builder.inttoptr(_address(builder, a, 2, row, loop.index), fptr))
+            xs = builder.shuffle_vector(builder.insert_element(undef, x, ir.IntType(32)(0)), undef, splat)
+            for v, wv in enumerate(wk):
+                builder.store(builder.call(fma, [xs, wv, builder.load(acc[r][v])]), acc[r][v])
+    zero = ir.Constant(vec, [0.0] * lanes)
+    for r, row in enumerate(rws):
+        for v, col in enumerate(cols):
+            y = builder.load(acc[r][v])
+            y = builder.select(relu, builder.select(builder.fcmp_ordered(">", y, zero), y, zero), y)
+            builder.store(y, builder.inttoptr(_address(builder, out, 2, row, col), vptr), align=4)
+
+
+# rows per tile by tile width: a 16-wide tile holds 8 accumulators in 4 rows; the narrow ones
+# take 8 rows, so that enough independent FMA chains hide the FMA latency (4 rows: the
+# 12-column product 26% and the 4-column one 70% slower). 24-wide tiles (12 accumulators,
+# all 16 ymm registers in use) ran 1-3% faster alone but no faster in the rollout.
+_TILE_ROWS = {16: 4, 8: 8, 4: 8}
+
+
+def _emit_strip(builder, arrays, ndims, n, j, width, k_dim, relu):
+    """IR for the columns j:j+width of all n rows: tiles of _TILE_ROWS[width] rows, then the
+    rows left over one at a time."""
+    rows = _TILE_ROWS[width]
+    n_full = builder.sub(n, builder.srem(n, cgutils.intp_t(rows)))
+    with cgutils.for_range_slice(builder, cgutils.intp_t(0), n_full, cgutils.intp_t(rows)) as (i, _):
+        _emit_tile(builder, arrays, ndims, i, j, rows, width, k_dim, relu)
+    with cgutils.for_range_slice(builder, n_full, n, cgutils.intp_t(1)) as (i, _):
+        _emit_tile(builder, arrays, ndims, i, j, 1, width, k_dim, relu)
+
+
+@intrinsic
+def _matmul_vec(typingctx, a, w, init, out, relu):
+    """out[:, :m4] = init + a @ w (m4: the columns rounded down to a multiple of 4) by strips
+    of 16 columns, then at most one of 8 and one of 4; each strip's weights stay in L1 while
+    its rows pass (in the rollout ~0.5% faster than row blocks that sweep all the columns).
+    The caller checks shapes and unit column strides: there are no bounds checks."""
+    for arg in (a, w, init, out):
+        if not isinstance(arg, types.Array) or arg.dtype != types.float32:
+            raise TypingError(f"matmul: float32 arrays expected, got {arg}")
+    sig = types.void(a, w, init, out, types.boolean)
+
+    def codegen(context, builder, signature, args):
+        arrays = [context.make_array(t)(context, builder, v) for t, v in zip(signature.args[:4], args[:4])]
+        ndims = [t.ndim for t in signature.args[:4]]
+        k_dim = cgutils.unpack_tuple(builder, arrays[0].shape, 2)[1]
+        n, m = cgutils.unpack_tuple(builder, arrays[3].shape, 2)
+        j = builder.and_(m, cgutils.intp_t(-16))
+        with cgutils.for_range_slice(builder, cgutils.intp_t(0), j, cgutils.intp_t(16)) as (j16, _):
+            _emit_strip(builder, arrays, ndims, n, j16, 16, k_dim, args[4])
+        for width in (8, 4):
+            fits = builder.icmp_signed(">=", builder.sub(m, j), cgutils.intp_t(width))
+            with builder.if_then(fits):
+                _emit_strip(builder, arrays, ndims, n, j, width, k_dim, args[4])
+            j = builder.select(fits, builder.add(j, cgutils.intp_t(width)), j)
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+def _init_at(init, i, j):
+    """init[j] for a bias vector, init[i, j] for a matrix (numba overload below)."""
+
+
+@overload(_init_at, jit_options=JIT)
+def _init_at_impl(init, i, j):
+    if init.ndim == 1:
+        return lambda init, i, j: init[j]
+    return lambda init, i, j: init[i, j]
+
+
+@nb.njit(**JIT)
+def matmul(a, w, init, out, relu):
+    """out = init + a @ w (optionally ReLU'd); init is a bias (m,) or a matrix (n, m), which
+    may be out itself (accumulate). a, w and out may be views with unit column strides."""
+    n, m = out.shape
+    if (a.shape[0] != n or w.shape[0] != a.shape[1] or w.shape[1] != m or init.shape[-1] != m
+            or (init.ndim == 2 and init.shape[0] != n)):
+        raise ValueError("matmul: shapes do not match")
+    if w.strides[1] != 4 or out.strides[1] != 4 or init.strides[-1] != 4:
+        raise ValueError("matmul: w, init and out need unit column strides")
+    _matmul_vec(a, w, init, out, relu)
+    for j in range(m - m % 4, m):  # columns beyond the vector tiles
+        for i in range(n):
+            s = _init_at(init, i, j)
+            for k in range(a.shape[1]):
+                s += a[i, k] * w[k, j]
+            out[i, j] = max(s, ZERO) if relu else s
+
+
+# --- element-wise
+
+# tanh(x) ~ x P(x^2) / Q(x^2) on [-9, 9] (clamped outside, where tanh is 1 in float32): a
+# rational fit (Sanathanan-Koerner iteration) with a float32 error below 4e-7. LLVM does not
+# vectorise libm's tanh and exp here; with them the GRU gates took ~10x longer.
+_TP = tuple(np.float32(v) for v in (9.99999974e-01, 1.30850735e-01, 3.10524930e-03, 1.11707215e-05,
+                                    -2.03090449e-08, 5.32745666e-11, -8.63824373e-14))
+_TQ = tuple(np.float32(v) for v in (1.0, 4.64183956e-01, 2.45000403e-02, 2.54819853e-04))
+_TLIM = np.float32(9.0)
+HALF = np.float32(0.5)
+ONE = np.float32(1.0)
+
+
+@nb.njit(**JIT)
+def tanh(x):
+    x = max(min(x, _TLIM), -_TLIM)  # vminps / vmaxps; a conditional clamp became blends (~10% slower)
+    u = x * x
+    u2 = u * u
+    # Estrin's scheme: a shorter dependency chain than Horner's (~4% faster in the GRU)
+    p = (_TP[0] + _TP[1] * u) + u2 * ((_TP[2] + _TP[3] * u) + u2 * ((_TP[4] + _TP[5] * u) + u2 * _TP[6]))
+    q = (_TQ[0] + _TQ[1] * u) + u2 * (_TQ[2] + _TQ[3] * u)
+    return x * p / q
+
+
+@nb.njit(**JIT)
+def sigmoid(x):
+    return HALF + HALF * tanh(HALF * x)
