@@ -38,7 +38,8 @@ autograd through the same loop (``benchmarks/bench_training.py``). The paper's s
 Validation loss and planning. Models of equal validation loss plan very differently: the
 shipped settings run again (new float rounding, best 4.07 against the shipped 4.05) succeeded
 in 94 of 120 sampled unseen-map episodes, the shipped checkpoint in 116; the ``fast`` preset's
-model in 109. Compare checkpoints by planning with them (``cocarry eval hil``).
+models in 109 (seed 0) and 117 (seed 1). Compare checkpoints by planning with them (``cocarry
+eval hil``).
 
 Determinism: the weights are initialised after ``torch.manual_seed(seed)``, the batch order
 comes from a numpy Generator and the posterior noise from a torch Generator, both seeded from
