@@ -279,8 +279,9 @@ def _batches(n: int, size: int, order: np.ndarray | None = None) -> list[np.ndar
 
 
 def _on_shards(pool: ThreadPoolExecutor, fn: Callable[..., Any], shards: int, *tensors: torch.Tensor) -> list[Any]:
-    """``fn`` on each of up to ``shards`` row-slices of the tensors, in parallel threads (torch
-    ops release the GIL), results in slice order so that summing them is deterministic."""
+    """``fn`` on each of up to ``shards`` row-slices of the tensors, in parallel threads (the
+    recurrence's kernels and torch's ops release the GIL), results in slice order so that
+    summing them is deterministic."""
     return list(pool.map(fn, *(t.chunk(shards) for t in tensors)))
 
 
