@@ -18,11 +18,12 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
-# Xvfb and xdotool drive the GUI tests in a real (virtual) X display.
+# Xvfb and xdotool drive the GUI tests in a real (virtual) X display; ImageMagick's `import`
+# takes their screenshots (tests/test_play_gui.py skips both window tests without any of the three).
 system-deps:
-	@if ! command -v Xvfb >/dev/null || ! command -v xdotool >/dev/null; then \
-		if [ "$$(id -u)" = 0 ]; then apt-get update -qq && apt-get install -y -qq xvfb xdotool x11-utils >/dev/null; \
-		else echo "note: install xvfb and xdotool (Debian) to run the GUI tests"; fi; \
+	@if ! command -v Xvfb >/dev/null || ! command -v xdotool >/dev/null || ! command -v import >/dev/null; then \
+		if [ "$$(id -u)" = 0 ]; then apt-get update -qq && apt-get install -y -qq xvfb xdotool x11-utils imagemagick >/dev/null; \
+		else echo "note: install xvfb, xdotool and imagemagick (Debian) to run the GUI tests"; fi; \
 	fi
 
 demo: venv

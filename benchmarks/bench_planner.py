@@ -9,12 +9,15 @@ work included) and the bare callback rate (``SpaceInformation.isValid`` on rando
 
 vrnn: the VRNN receding-horizon planner (cocarry.planners.vrnn_planner, 64 candidates over 3 s)
 at the model's frame skip 1 (the shipped checkpoint) and 3 (an untrained model of that frame
-skip: the cost does not depend on the weights). ``cycle``: one full planning cycle per frame
+skip: the cost does not depend on the weights), and the paper authors' model (``paper``, frame
+skip 5: 18 model steps for the 3 s). ``cycle``: one full planning cycle per frame
 (``act`` with ``plan_every=1`` and no real-time guard: observe, rollout, scoring, control),
 median and p99, with the rollout and scoring parts timed alone. ``act``: the ``vrnn`` partner as
-it plays (defaults: planning every third frame, real-time guard on), p99 over every frame.
-Targets on 2 cores: cycle median <= 25 ms at skip 1 and <= 10 ms at skip 3, ``act`` p99 under
-33 ms (one 30 Hz frame) in every configuration.
+it plays (defaults: planning on its worker thread, a request every third frame), frames paced at
+30 Hz, p99 over every frame while the worker plans, with the plans per second it delivered.
+Targets on a quiet 2-core machine: cycle median <= 20 ms and p99 <= 25 ms at skip 1, median
+<= 10 ms at skip 3, ``act`` p99 <= 2 ms in every configuration. The
+machine may be shared: compare versions in one run, interleaved, over many repetitions.
 
     python benchmarks/bench_planner.py [--json] [--only rrt|vrnn] [--frames N]
 """
@@ -87,14 +90,18 @@ def _ms(values: list[float]) -> dict[str, float]:
     return {"median_ms": float(np.median(v)), "p99_ms": float(np.percentile(v, 99)), "max_ms": float(v.max())}
 
 
-def _drive(planner, scenario, frames: int) -> list[float]:
-    """Wall time of ``act`` on each of ``frames`` frames of a table sliding 1 px per frame."""
+def _drive(planner, scenario, frames: int, paced: bool = False) -> list[float]:
+    """Wall time of ``act`` on each of ``frames`` frames of a table sliding 1 px per frame;
+    ``paced``: one frame per 1/30 s of wall time (a real-time planner plans in between)."""
     from cocarry.partners.protocol import observation
 
     planner.reset(scenario.to_dict())
     times, last = [], np.zeros(2)
     x0, y0, th = scenario.table_init
+    begin = time.perf_counter()
     for step in range(frames):
+        if paced:
+            time.sleep(max(0.0, begin + step / 30 - time.perf_counter()))
         state = np.array([x0 + step, y0, th, 30.0, 0.0, 0.0])
         start = time.perf_counter()
         last = planner.act(observation(step / 30, step, state, last))
@@ -108,12 +115,13 @@ def bench_vrnn(args: argparse.Namespace) -> dict:
     from cocarry.models.checkpoint import load_model
     from cocarry.models.motion import MotionModel
     from cocarry.models.vrnn import VRNNConfig, VRNN
-    from cocarry.planners.vrnn_planner import PlannerConfig, VRNNPlanner, score_candidates
+    from cocarry.planners.scoring import score_candidates
+    from cocarry.planners.vrnn_planner import PlannerConfig, VRNNPlanner
     from cocarry.sim import geometry
 
     scenario = get_map_set("train")[10]
     torch.manual_seed(args.seed)
-    models = {1: load_model(), 3: MotionModel(VRNN(VRNNConfig(frame_skip=3)))}
+    models = {1: load_model(), 3: MotionModel(VRNN(VRNNConfig(frame_skip=3))), 5: load_model("paper")}
     out: dict[str, dict] = {}
     for skip, model in models.items():
         rng = np.random.default_rng(args.seed)
@@ -134,19 +142,23 @@ def bench_vrnn(args: argparse.Namespace) -> dict:
             rollout.append(mid - start)
             scoring.append(time.perf_counter() - mid)
         live = VRNNPlanner("robot", np.random.default_rng(args.seed), PlannerConfig(), model=model)
-        _drive(live, scenario, 60)
-        acts = _drive(live, scenario, args.frames)
+        acts = _drive(live, scenario, args.frames, paced=True)
+        stats = live.planning_stats()
+        live.close()
         out[f"skip{skip}"] = {
             "horizon_steps": cycle.horizon,
             "candidates": c.n_candidates,
             "cycle": _ms(times),
             "rollout": _ms(rollout),
             "scoring": _ms(scoring),
-            "act_vrnn_partner": {**_ms(acts), "skipped_cycles": live.diagnostics.skipped,
-                                 "cycles": live.diagnostics.cycles},
-            "target_cycle_median_ms": 25.0 if skip == 1 else 10.0,
-            "meets_targets": bool(np.median(times) * 1e3 <= (25.0 if skip == 1 else 10.0)
-                                  and np.percentile(acts, 99) * 1e3 < 33.0),
+            "act_vrnn_partner": {**_ms(acts), "plans_per_s": stats["plans_per_s"],
+                                 "background_cycle_p50_ms": stats["cycle_ms_p50"],
+                                 "plan_age_p99_ms": stats["plan_age_ms_p99"], "target_p99_ms": 2.0},
+            "target_cycle_median_ms": 20.0 if skip == 1 else 10.0,
+            "target_cycle_p99_ms": 25.0 if skip == 1 else None,
+            "meets_targets": bool(np.median(times) * 1e3 <= (20.0 if skip == 1 else 10.0)
+                                  and (skip != 1 or np.percentile(times, 99) * 1e3 <= 25.0)
+                                  and np.percentile(acts, 99) * 1e3 <= 2.0),
         }
     return out
 

@@ -54,7 +54,10 @@ def dataset(tmp_path: Path) -> Path:
 
 
 def run(capsys, *argv: str) -> tuple[int, str, str]:
-    code = cli.main(["data", *map(str, argv)])
+    try:
+        code = cli.main(["data", *map(str, argv)])
+    except SystemExit as exc:  # options the parser refuses (cocarry.ui.args)
+        code = exc.code
     out, err = capsys.readouterr()
     return code, out, err
 

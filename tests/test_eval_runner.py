@@ -50,7 +50,10 @@ def test_scripted_partners_succeed_and_collide(tmp_path):
 def test_playback_of_both_ends_reproduces_the_recording(tmp_path):
     first = run_sweep(tasks_for([EASY.to_dict()], "sim-human", "sim-human", seed=3), tmp_path / "a", progress=False)[0]
     recorded = first["episode"]
-    tasks = tasks_for([EASY.to_dict()], "playback", f"data:{tmp_path}/a", seed=9, ground_truth=[recorded])
+    split = tmp_path / "dataset" / "test_holdout"  # data:DIR/SPLIT replays that split's demonstration
+    split.mkdir(parents=True)
+    (split / "ep-000000.npz").write_bytes(Path(recorded).read_bytes())
+    tasks = tasks_for([EASY.to_dict()], "playback", f"data:{split}", seed=9, ground_truth=[recorded])
     again = run_sweep(tasks, tmp_path / "b", progress=False)[0]
     a, b = load_episode(recorded), load_episode(again["episode"])
     assert np.array_equal(a.states, b.states) and np.array_equal(a.actions, b.actions)

@@ -204,3 +204,88 @@ def test_clearance_and_reward():
     expected = (-0.1 + math.exp(-(700**2) / (2 * 300**2)) - math.exp(-(300**2) / (2 * 50**2))
                 - sum(math.exp(-(d**2) / (2 * 50**2)) for d in (x, 1200 - x, y, 600 - y)))
     assert r == pytest.approx(expected)
+
+
+def test_fused_reward_and_classify_equal_the_separate_kernels():
+    rng = np.random.default_rng(5)
+    a = scene([[480, 300], [720, 180], [720, 420]], goal=(960, 300))
+    b = scene([[200, 100]], goal=(1000, 500))
+    packed = g.PackedScenes.from_scenarios([a, b])
+    n = 3000
+    poses = np.c_[rng.uniform(0, 1200, n), rng.uniform(0, 600, n), rng.uniform(0, 2 * math.pi, n)]
+    idx = rng.integers(0, 2, n)
+    for parallel in (False, True):
+        reward, code = g.reward_and_classify(poses, packed, idx, parallel=parallel)
+        assert code.dtype == np.int8 and reward.dtype == np.float64
+        assert np.array_equal(reward, g.shaped_reward(poses, packed, idx, parallel=parallel))
+        assert np.array_equal(code, g.classify(poses, packed, idx, parallel=parallel))
+    assert set(np.unique(code)) == {g.NONE, g.SUCCESS, g.OBSTACLE, g.WALL}
+
+
+def test_clearance_one_equals_the_batched_clearance():
+    rng = np.random.default_rng(6)
+    sc = scene([[480, 300], [720, 180]])
+    packed = g.as_packed(sc)
+    poses = np.c_[rng.uniform(0, 1200, 200), rng.uniform(0, 600, 200), rng.uniform(0, 2 * math.pi, 200)]
+    parts = np.empty((3, 4, 2))
+    one = [g.clearance_one(x, y, th, packed.obstacle_rects[0], packed.obstacle_polys[0], packed.n_obstacles[0],
+                           packed.window[0], packed.window[1], parts) for x, y, th in poses]
+    assert np.array_equal(np.array(one), g.clearance(poses, sc))
+
+
+def test_kernels_release_the_gil():
+    # the planner runs them from a background thread (scoring calls the per-pose functions)
+    kernels = [g._classify_kernel, g._clearance_kernel, g._reward_kernel, g._reward_outcome_kernel]
+    for run in kernels:
+        for build in (run.serial, run.threaded):
+            assert build.targetoptions.get("nogil") is True, build
+    for fn in (g.classify_one, g.reward_one, g.clearance_one, g.obstacle_distance_one):
+        assert fn.targetoptions.get("nogil") is True, fn
+
+
+def _score_by_arrays(futures, sc, collision_penalty, goal_bonus, clearance_margin=0.0, clearance_penalty=0.0,
+                     rotation_penalty=0.0):
+    """score_candidates as whole-array operations on every pose (its former implementation)."""
+    from cocarry.planners.control import wrap_to_pi
+
+    n, t = futures.shape[:2]
+    flat = futures.reshape(n * t, -1)
+    reward = g.shaped_reward(flat, sc).reshape(n, t)
+    if clearance_margin > 0.0 and clearance_penalty > 0.0:
+        gap = g.clearance(flat, sc).reshape(n, t)
+        reward -= clearance_penalty * np.clip(1.0 - gap / clearance_margin, 0.0, 1.0)
+    code = g.classify(flat, sc).reshape(n, t)
+    ended = code != g.NONE
+    first = np.where(ended.any(axis=1), ended.argmax(axis=1), t)
+    alive = np.arange(t)[None, :] <= first[:, None]
+    end_code = np.where(first < t, code[np.arange(n), np.minimum(first, t - 1)], g.NONE)
+    remaining = t - first
+    if rotation_penalty > 0.0:
+        reward -= rotation_penalty * np.abs(wrap_to_pi(np.diff(futures[..., 2], axis=1, prepend=futures[:, :1, 2])))
+    score = (reward * alive).sum(axis=1)
+    score += np.where(end_code == g.SUCCESS, goal_bonus * remaining, 0.0)
+    score -= np.where((end_code == g.OBSTACLE) | (end_code == g.WALL), collision_penalty * remaining, 0.0)
+    return score, end_code
+
+
+@pytest.mark.parametrize("t", [1, 7, 90, 300])
+def test_score_candidates_kernel_equals_the_array_formulation_bitwise(t):
+    from cocarry.planners.scoring import score_candidates
+
+    rng = np.random.default_rng(t)
+    sc = scene([[480, 300], [720, 180], [720, 420]], goal=(960, 300))
+    n = 48
+    start = np.c_[rng.uniform(150, 1050, n), rng.uniform(100, 500, n), rng.uniform(0, 2 * math.pi, n)]
+    steps = rng.normal(0, [6, 6, 0.08], (n, t, 3)) + rng.normal(0, [4, 4, 0.05], (n, 1, 3))
+    futures = start[:, None] + np.cumsum(steps, axis=1)
+    futures[..., 2] = np.mod(futures[..., 2], 2 * math.pi)
+    codes = set()
+    for costs in ({}, {"clearance_margin": 40.0, "clearance_penalty": 1.5}, {"rotation_penalty": 0.5},
+                  {"clearance_margin": 25.0, "clearance_penalty": 2.0, "rotation_penalty": 0.3}):
+        score, code = score_candidates(futures, sc, 5.0, 3.0, **costs)
+        ref_score, ref_code = _score_by_arrays(futures, sc, 5.0, 3.0, **costs)
+        assert code.dtype == ref_code.dtype and np.array_equal(code, ref_code)
+        assert np.array_equal(score, ref_score)
+        codes |= set(code.tolist())
+    if t >= 90:
+        assert codes == {g.NONE, g.SUCCESS, g.OBSTACLE, g.WALL}

@@ -436,3 +436,24 @@ def test_ctrl_c_keeps_finished_episodes_and_no_partial_file(tmp_path: Path, near
     for path in files:
         assert path.suffix == ".npz" and not path.name.startswith(".")
         assert load_episode(path).outcome == "timeout"
+
+
+def test_a_vrnn_robot_keeps_planning_while_people_play() -> None:
+    """The robot a person plays against plans all along (it once planned only at the start):
+    60 frames paced at 30 Hz must bring several plans, however slow the machine is."""
+    s = session(PlayConfig(robot="vrnn?n_candidates=16", human="sim-human", map_set="unseen", seed=3))
+    start = time.perf_counter()
+    for frame in range(60):
+        time.sleep(max(0.0, start + frame / 30 - time.perf_counter()))
+        s.tick([], set())
+    stats = s.partners["robot"].planning_stats()
+    assert stats["cycles"] >= 5 and stats["mode"] == "realtime"
+    assert "plans/s" in s.hud_text()
+    worker = s.partners["robot"]._worker
+    s.quit()
+    assert not worker._thread.is_alive()
+
+
+def test_cli_rejects_a_dead_zone_outside_zero_to_one(capsys) -> None:
+    assert cli.main(["play", "--dead-zone", "1.5"]) == 2
+    assert "--dead-zone" in capsys.readouterr().err

@@ -96,7 +96,7 @@ def test_missing_key_and_bad_yaml(tmp_path: Path) -> None:
     with pytest.raises(StudyError, match="field 'conditions': is required"):
         parse_protocol({"name": "x", "map_sets": ["train"]}, source="p.yaml")
     (tmp_path / "bad.yaml").write_text("name: [unclosed\n")
-    with pytest.raises(StudyError, match="bad.yaml: not valid YAML"):
+    with pytest.raises(StudyError, match="bad.yaml: invalid YAML"):
         load_protocol(tmp_path / "bad.yaml")
 
 

@@ -1,4 +1,5 @@
-"""The VRNN receding-horizon planner: scoring, real-time fallback, the partner protocol."""
+"""The VRNN receding-horizon planner: scoring, offline planning, the partner protocol (real time:
+test_realtime.py)."""
 
 import numpy as np
 import pytest
@@ -7,7 +8,8 @@ import torch
 from cocarry.models.motion import MotionModel
 from cocarry.models.vrnn import VRNN, VRNNConfig
 from cocarry.partners.protocol import PartnerError, make_partner, observation
-from cocarry.planners.vrnn_planner import PlannerConfig, VRNNPlanner, plan_deviation, score_candidates
+from cocarry.planners.scoring import plan_deviation, score_candidates
+from cocarry.planners.vrnn_planner import PlannerConfig, VRNNPlanner
 from cocarry.sim import geometry
 from cocarry.sim.scenario import Scenario
 
@@ -91,21 +93,9 @@ def test_plans_every_frame_offline_and_tracks_its_plan(random_model):
         a = p.act(obs_at(t, SC.table_init))
         assert a.shape == (2,) and np.all(np.abs(a) <= 1)
     d = p.diagnostics
-    assert d.cycles == 5 and d.skipped == 0
+    assert d.cycles == 5 and d.fallback_frames == 0 and d.plan_age_frames == []  # offline: no ages kept
     assert d.candidates.shape == (8, 90, 3) and d.scores.shape == (8,)
     assert np.array_equal(p.last_plan, d.candidates[d.chosen])
-
-
-def test_a_late_cycle_keeps_the_previous_plan(random_model):
-    cfg = PlannerConfig(realtime=True, budget_s=1e-6, n_candidates=8, plan_every=1)  # any cycle is too slow
-    p = VRNNPlanner("robot", np.random.default_rng(0), cfg, model=random_model)
-    p.reset(SC.to_dict())
-    p.act(obs_at(0, SC.table_init))  # the first plan is always made
-    first = p.last_plan.copy()
-    for t in range(1, 4):
-        p.act(obs_at(t, SC.table_init))
-    assert p.diagnostics.cycles == 1 and p.diagnostics.skipped == 3 and p.diagnostics.late == 1
-    assert np.array_equal(p.last_plan, first)
 
 
 def test_same_seed_same_plans(random_model):

@@ -215,7 +215,8 @@ def dataset_info(
     """Summary of a dataset directory, reading every split and skipping (and listing) bad
     files instead of failing.
 
-    Keys: ``root``, ``manifest`` (None if absent or unreadable), ``counts`` (loadable episodes
+    Keys: ``root``, ``manifest`` (None if absent or unreadable), ``manifest_error`` (why a
+    ``dataset.json`` that is there cannot be read, else None), ``counts`` (loadable episodes
     per split), ``bad_files`` (list of {path, error}), the summary of all episodes
     (``episodes``, ``steps``, ``sources``, ``outcomes``, ``success_rate``, ``duration_s`` and
     ``success_duration_s`` as mean/std/min/max seconds, ``per_map_set``, ``per_map`` (by
@@ -228,16 +229,20 @@ def dataset_info(
     ``route_classifier(episode) -> str`` when one is given, else None.
     """
     root = Path(root)
-    try:
-        manifest: dict[str, Any] | None = read_manifest(root)
-    except ValueError:
-        manifest = None
+    manifest: dict[str, Any] | None = None
+    manifest_error: str | None = None
+    if (root / MANIFEST).exists():
+        try:
+            manifest = read_manifest(root)
+        except ValueError as exc:
+            manifest_error = str(exc)
     bad: list[EpisodeError] = []
     by_split = {split: load_split(root, split, skip_bad=True, bad=bad) for split in SPLITS}
     everything = [ep for eps in by_split.values() for ep in eps]
     return {
         "root": str(root),
         "manifest": manifest,
+        "manifest_error": manifest_error,
         "counts": {split: len(eps) for split, eps in by_split.items()},
         "bad_files": [{"path": str(e.path), "error": str(e)} for e in bad],
         **summarize(everything, route_classifier),

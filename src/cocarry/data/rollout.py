@@ -11,6 +11,13 @@ other's last applied action, only for partners that set ``wants_partner_force = 
 output goes through :func:`~cocarry.partners.protocol.checked_action`. A partner that exposes a
 ``last_plan`` attribute ((H, 3) poses or None after ``act``) has it recorded as the episode's
 ``plans`` (robot first, else human).
+
+``clock`` (:mod:`cocarry.data.pacing`): ``"offline"`` (reproducible) waits for every ``act``;
+``"realtime"`` paces the steps at 30 Hz of wall time and applies the robot's actions as
+late as its compute time makes them; ``"auto"`` (default) is realtime for partners that plan
+in real time (``vrnn``, ``rrt``) and offline for all others. A realtime episode stores its timing in ``extra["timing"]``
+and, for a robot with ``planning_stats()`` (the real-time planners), that dict in
+``extra["planner"]``.
 """
 
 from __future__ import annotations
@@ -29,6 +36,7 @@ from cocarry.sim.scenario import Scenario
 from cocarry.sim.table_carry import MAX_STEPS, coerce_scenario
 
 from .episode import Episode
+from .pacing import RealtimeClock, make_clock
 
 _OUTCOME = {geometry.SUCCESS: "success", geometry.OBSTACLE: "obstacle", geometry.WALL: "wall"}
 _META_KEYS = frozenset({"source", "participants", "seed", "extra"})
@@ -43,12 +51,14 @@ def run_episode(
     max_steps: int = MAX_STEPS,
     interaction_penalty: float = 0.0,
     meta: Mapping[str, Any] | None = None,
+    clock: str | RealtimeClock = "auto",
 ) -> Episode:
     """Play ``scenario`` with ``robot`` (player 1) and ``human`` (player 2) until the goal is
     touched, the table collides, or ``max_steps`` pass (outcome "timeout").
 
     ``meta`` may hold ``source`` (default "synthetic"), ``participants`` (default: each
     partner's ``name`` attribute or class name), ``seed`` and ``extra`` (see :class:`Episode`).
+    ``clock``: ``"auto"``, ``"offline"``, ``"realtime"`` or a :class:`~cocarry.data.pacing.RealtimeClock`.
     """
     sc = coerce_scenario(scenario)
     if max_steps < 1:
@@ -58,6 +68,7 @@ def run_episode(
     if unknown:
         raise ValueError(f"run_episode: unknown meta key(s) {unknown}; allowed: {sorted(_META_KEYS)}")
     validate_scenario(sc)
+    pacer = make_clock(clock, robot, human)
     sim = BatchSim(geometry.as_packed(sc), 1, params, interaction_penalty)
     scene = np.zeros(1, dtype=np.int64)
     # states[t] is the state at the start of step t; each step reads row t and writes row t + 1
@@ -80,9 +91,30 @@ def run_episode(
     outcome = "timeout"
     n = max_steps
     result = sim.result
+    pending: tuple[int, np.ndarray] | None = None  # realtime: (step it applies at, late action)
+    robot_free = 0  # realtime: the first step at which the robot is asked again
+    if pacer is not None:
+        pacer.start(dt)
     for t in range(max_steps):
         row = states[t]
-        a_r = checked_action(robot, robot.act(observation(t * dt, t, row, last_r, last_h if robot_pf else None)), "robot")
+        if pacer is None:
+            a_r = checked_action(robot, robot.act(observation(t * dt, t, row, last_r, last_h if robot_pf else None)), "robot")
+        else:
+            pacer.wait_for(t)
+            a_r = last_r
+            if pending is not None and pending[0] == t:
+                a_r, pending = pending[1], None
+            elif t >= robot_free:
+                obs = observation(t * dt, t, row, last_r, last_h if robot_pf else None)
+                new, lag = pacer.timed(lambda: robot.act(obs))
+                new = checked_action(robot, new, "robot")
+                robot_free = t + lag + 1
+                if lag == 0:
+                    a_r = new
+                else:
+                    pending = (t + lag, new)
+            if pending is not None or t < robot_free - 1:
+                pacer.held_frames += 1
         a_h = checked_action(human, human.act(observation(t * dt, t, row, last_h, last_r if human_pf else None)), "human")
         if plan_source is not None:
             plan = plan_source.last_plan
@@ -100,6 +132,12 @@ def run_episode(
             outcome, n = _OUTCOME[code], t + 1
             break
 
+    if pacer is not None:
+        timing = {"timing": pacer.stats()}
+        stats = getattr(robot, "planning_stats", None)
+        if callable(stats):
+            timing["planner"] = stats()
+        meta["extra"] = {**dict(meta.get("extra") or {}), **timing}
     meta.setdefault("source", "synthetic")
     meta.setdefault("participants", (_name(robot), _name(human)))
     return Episode.from_rollout(

@@ -30,6 +30,7 @@ def episode_summary(ep: Episode) -> dict[str, Any]:
         "interaction_force_p95_abs": float(np.percentile(f, 95)) if len(f) else 0.0,
         "fluency": {name: float(v.mean()) if len(v) else 0.0 for name, v in flags.items()},
         "return": float(ep.rewards.sum()),
+        **{key: ep.extra[key] for key in ("timing", "planner") if key in ep.extra},
     }
 
 
@@ -56,7 +57,39 @@ def aggregate(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "outcomes": {k: outcomes.count(k) for k in ("success", "obstacle", "wall", "timeout")},
         "interaction_force_mean_abs": _stats([s["interaction_force_mean_abs"] for s in summaries]),
         "fluency": {k: _stats([s["fluency"][k] for s in summaries])["mean"] for k in fluency_keys},
+        **realtime_aggregate(summaries),
     }
+
+
+def realtime_aggregate(summaries: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """For episodes run on the real-time clock (:mod:`cocarry.data.pacing`): the robot's act
+    latency and late actions, and its planner's plans per second, plan age and fallback frames
+    (worst episode and mean over episodes); {} for offline sweeps."""
+    timed = [s for s in summaries if "timing" in s]
+    if not timed:
+        return {}
+    out: dict[str, Any] = {"clock": "realtime"}
+
+    def values(block: str, key: str) -> list[float]:
+        return [s[block][key] for s in timed if s.get(block, {}).get(key) is not None]
+
+    act = values("timing", "act_ms_p99")
+    out["act_ms_p99"] = {"mean": float(np.mean(act)) if act else None, "max": max(act, default=None)}
+    out["late_actions"] = int(sum(values("timing", "late_actions")))
+    out["behind_frames"] = int(sum(values("timing", "behind_frames")))
+    if any("planner" in s for s in timed):
+        frames = sum(values("planner", "frames"))
+        rate = values("planner", "plans_per_s")
+        age99, age_max = values("planner", "plan_age_ms_p99"), values("planner", "plan_age_ms_max")
+        out["planner"] = {
+            "plans_per_s": {"mean": float(np.mean(rate)) if rate else None, "min": min(rate, default=None)},
+            "plan_age_ms_p99": {"mean": float(np.mean(age99)) if age99 else None, "max": max(age99, default=None)},
+            "plan_age_ms_max": max(age_max, default=None),
+            "degraded_cycles": int(sum(values("planner", "degraded_cycles"))),
+            "cycles": int(sum(values("planner", "cycles"))),
+            "fallback_frame_share": sum(values("planner", "fallback_frames")) / frames if frames else None,
+        }
+    return out
 
 
 def _resampled(poses: np.ndarray, n: int) -> np.ndarray:

@@ -154,16 +154,22 @@ class RRTPlans:
     """Centralized RRT as a plan source: ``n`` independent RRT solutions from the current pose,
     travelled at the history's speed (:func:`cocarry.planners.rrt.rrt_plans`). Each search is
     capped by validity checks, not time, so the numbers depend only on the seed. Give it the
-    VRNN's ``history_frames`` so both are evaluated at the same start times."""
+    VRNN's ``history_frames`` so both are evaluated at the same start times, and its
+    ``frame_skip`` as ``frame_step`` so both are scored at the same frames (L2 sums, and FD
+    compares, one term per plan pose: plans of a coarser model must not be compared with
+    denser ones)."""
 
-    def __init__(self, name: str = "rrt-central", max_checks: int = 20_000, history_frames: int = 30) -> None:
+    def __init__(self, name: str = "rrt-central", max_checks: int = 20_000, history_frames: int = 30,
+                 frame_step: int = 1) -> None:
         self.name = name
-        self.frame_step = 1
+        self.frame_step = int(frame_step)
         self.history_frames = history_frames
         self.max_checks = max_checks
 
     def plans(self, history: np.ndarray, scenario: Scenario, n: int, horizon: int,
               rng: np.random.Generator) -> np.ndarray:
+        """(n, horizon, 3): every ``frame_step``-th pose of plans over horizon * frame_step frames."""
         from cocarry.planners.rrt import rrt_plans
 
-        return rrt_plans(history, scenario, n, horizon, rng, max_checks=self.max_checks)
+        k = self.frame_step
+        return rrt_plans(history, scenario, n, horizon * k, rng, max_checks=self.max_checks)[:, k - 1::k]

@@ -222,6 +222,10 @@ replaced by a classifier's held-out judgement.
 
 ## Table II: task success with a human partner
 
+Planners on the offline clock (`vrnn-offline`, `rrt-offline` with validity-check caps: each
+action waited for, so the numbers are reproducible). What a person playing meets is the
+real-time clock: `benchmarks/bench_realtime.py` measures it, under load.
+
 {_table2(metrics)}
 
 ![task](figures/success_time.png)

@@ -43,12 +43,13 @@ from cocarry.data.episode import load_episode
 from .episodes import aggregate, trajectory_comparison
 from .humanlike import human_likeness
 from .runner import run_sweep, tasks_for
-from .scenarios import split_scenarios
+from .scenarios import SPLIT_ALIASES, resolve_scenarios
 
-SPLITS = {"holdout": "test_holdout", "unseen": "unseen_map"}
+# Report label -> dataset split; a Table II cell is `cocarry eval hil --maps data:LABEL --data DATA`.
+SPLITS = dict(SPLIT_ALIASES)
 # Deterministic planner settings (see the module docstring).
 PLANNERS = {
-    "Dec-RRT": "rrt?max_checks=2000&initial_max_checks=60000&budget=60&initial_budget=60&replan_every=5",
+    "Dec-RRT": "rrt-offline?max_checks=2000&initial_max_checks=60000&budget=60&initial_budget=60&replan_every=5",
     "VRNN": "vrnn-offline",
 }
 
@@ -101,7 +102,7 @@ def _plan_tables(data: Path, model, settings: Settings, timer: Timer) -> tuple[d
 
     tables, panels = {}, []
     history = model.history_steps * model.frame_skip  # both sources start at the same frames
-    sources = {"Centralized RRT": RRTPlans(history_frames=history), "VRNN": VRNNPlans(model)}
+    sources = {"Centralized RRT": RRTPlans(history_frames=history, frame_step=model.frame_skip), "VRNN": VRNNPlans(model)}
     for short, split in SPLITS.items():
         episodes = load_split(data, split)
         for name, source in sources.items():
@@ -117,7 +118,8 @@ def _hil(data: Path, out: Path, planners: dict[str, str], settings: Settings, ti
     """Every Table II cell as one sweep of tasks (cached per episode under OUT/hil)."""
     cells, tasks = [], []
     for short, split in SPLITS.items():
-        scenarios, files = split_scenarios(data, split, settings.episodes_per_cell)
+        # data:LABEL, not the bare label: a bare `unseen` is the built-in map set, without ground truth
+        scenarios, files = resolve_scenarios(f"data:{short}", settings.episodes_per_cell, settings.seed, data)
         for planner, spec in planners.items():
             for human in ("simulated", "playback"):
                 human_spec = "sim-human" if human == "simulated" else f"data:{data}/{split}"

@@ -9,14 +9,16 @@ same results for the same seed, whatever the order in which tasks finish.
 
 Partner specs are those of :mod:`cocarry.partners.protocol` (built-in names or
 ``module:factory``), plus ``data:DIR/SPLIT`` for the human slot: the recorded human actions of
-each ground-truth demonstration in that dataset split, replayed open loop on its scenario while
-the robot acts (the paper's "human data playback"). ``playback`` in the robot slot replays the
-demonstration's robot actions likewise.
+the demonstration in that dataset split on each task's scenario (matched by layout, see
+:func:`playback_file`), replayed open loop while the robot acts (the paper's "human data
+playback"). ``playback`` in the robot slot replays the ground truth's robot actions likewise.
 """
 
 from __future__ import annotations
 
+import functools
 import json
+import logging
 import os
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
@@ -27,16 +29,18 @@ import multiprocessing
 import numpy as np
 
 from cocarry.atomic import atomic_write_text
-from cocarry.data.episode import load_episode, save_episode
+from cocarry.data.episode import EpisodeError, load_episode, save_episode
 from cocarry.data.rollout import run_episode
 from cocarry.partners.basic import Playback
-from cocarry.partners.protocol import make_partner
+from cocarry.partners.protocol import check_partner_spec, close_partners, make_partner
+from cocarry.sim.scenario import Scenario
 from cocarry.sim.table_carry import MAX_STEPS
 
 from .episodes import episode_summary
 
 PLAYBACK = "playback"
 DATA_PREFIX = "data:"
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -51,38 +55,148 @@ class Task:
     seed: int
     max_steps: int = MAX_STEPS
     ground_truth: str | None = None
+    clock: str = "auto"  # cocarry.data.pacing: "auto", "offline" (reproducible) or "realtime" (30 Hz, wall time)
 
     @property
     def key(self) -> str:
         return f"ep-{self.index:05d}"
 
 
+def playback_source(spec: str) -> tuple[Path, str]:
+    """The dataset directory and split of a ``data:DIR/SPLIT`` spec (``holdout`` / ``unseen``
+    stand for test_holdout / unseen_map); ValueError naming the spec when the directory or the
+    split does not exist."""
+    from cocarry.data.dataset import SPLITS, split_dir
+
+    from .scenarios import SPLIT_ALIASES
+
+    path = Path(spec.removeprefix(DATA_PREFIX))
+    root, split = path.parent, SPLIT_ALIASES.get(path.name, path.name)
+    if split not in SPLITS:
+        raise ValueError(f"{spec!r}: {path.name!r} is not a dataset split; write data:DIR/SPLIT with SPLIT one of "
+                         f"{', '.join(SPLITS)}")
+    if not split_dir(root, split).is_dir():
+        what = "split directory" if root.is_dir() else "dataset directory"
+        raise ValueError(f"{spec!r}: no such {what} {split_dir(root, split) if root.is_dir() else root}")
+    return root, split
+
+
+def _scenario_key(scenario: dict) -> str:
+    """A scenario's layout (start, goal, obstacles, window, dt; not its name) as a hashable key,
+    rounded so a JSON round trip does not change it."""
+    sc = Scenario.from_dict(scenario).to_dict()
+    return json.dumps({k: np.round(np.asarray(sc[k], dtype=np.float64), 6).tolist()
+                       for k in ("table_init", "goal", "obstacles", "obstacle_sizes", "window", "dt")})
+
+
+@functools.lru_cache(maxsize=16)
+def _split_index(root: str, split: str) -> dict[str, list[tuple[str, str]]]:
+    """Scenario layout key -> [(scenario name, demonstration file)] of a dataset split."""
+    from cocarry.data.dataset import episode_files, load_split
+
+    index: dict[str, list[tuple[str, str]]] = {}
+    for path, ep in zip(episode_files(root, split), load_split(root, split)):
+        index.setdefault(_scenario_key(ep.scenario.to_dict()), []).append((ep.scenario_name, str(path)))
+    if not index:
+        raise ValueError(f"data:{root}/{split}: the split has no demonstrations")
+    return index
+
+
+def playback_file(spec: str, task: Task) -> str:
+    """The demonstration a ``playback`` or ``data:DIR/SPLIT`` partner replays in ``task``.
+
+    ``playback`` replays the task's ground truth. ``data:DIR/SPLIT`` replays a demonstration of
+    that split on the same scenario layout as the task: the task's ground truth when it lies in
+    the split, else one with the same scenario name, else any with that layout (several are
+    taken in turn by task index). ValueError naming the spec when there is none: replaying
+    actions recorded on another map would be a silently wrong run."""
+    if spec == PLAYBACK:
+        if task.ground_truth is None:
+            raise ValueError(f"{spec!r} replays the ground truth of each scenario, but task {task.index} "
+                             f"({task.scenario.get('name') or 'unnamed scenario'}) has none: take scenarios "
+                             "from a dataset split (--maps holdout|unseen)")
+        return task.ground_truth
+    root, split = playback_source(spec)
+    matches = _split_index(str(root), split).get(_scenario_key(task.scenario), [])
+    if not matches:
+        raise ValueError(f"{spec!r}: no demonstration in {root / split} is on scenario "
+                         f"{task.scenario.get('name') or '(unnamed)'} of this sweep; choose --maps that draw "
+                         "the scenarios of that split")
+    if task.ground_truth is not None:
+        own = [f for _, f in matches if Path(f).resolve() == Path(task.ground_truth).resolve()]
+        if own:
+            return own[0]
+    named = [f for name, f in matches if name and name == task.scenario.get("name")]
+    files = named or [f for _, f in matches]
+    return files[task.index % len(files)]
+
+
+def check_partner(spec: str, tasks: Sequence[Task]) -> None:
+    """Check a partner spec against a sweep before it starts: a built-in name or import path
+    must name a partner factory (:func:`cocarry.partners.protocol.check_partner_spec`);
+    ``playback`` and ``data:DIR/SPLIT`` must find a demonstration for every task
+    (:func:`playback_file`). Raises ValueError (a PartnerError for factories)."""
+    if spec == PLAYBACK or spec.startswith(DATA_PREFIX):
+        for task in tasks:
+            playback_file(spec, task)
+    else:
+        check_partner_spec(spec)
+
+
 def _partner(spec: str, role: str, task: Task, rng: np.random.Generator):
     if spec == PLAYBACK or spec.startswith(DATA_PREFIX):
-        if task.ground_truth is None:
-            raise ValueError(f"{role} partner {spec!r} replays a demonstration, but task {task.index} has none")
-        actions = load_episode(task.ground_truth).actions
+        actions = load_episode(playback_file(spec, task)).actions
         return Playback(actions[:, :2] if role == "robot" else actions[:, 2:], name=f"{spec}")
     return make_partner(spec, role, rng)
 
 
+def _cached_summary(task: Task, out: Path) -> dict[str, Any] | None:
+    """The cached summary of ``task`` under ``out``, or None when it must be run (again): no
+    cache, a summary that is not valid JSON, or an episode file that does not load (each logged
+    as a warning naming the file). A valid summary of another task raises (:func:`_check_same_task`)."""
+    cached = out / f"{task.key}.json"
+    if not cached.exists():
+        return None
+    try:
+        summary = json.loads(cached.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        log.warning("%s: corrupt cached summary (%s); running episode %d again", cached, exc, task.index)
+        return None
+    if not isinstance(summary, dict):
+        log.warning("%s: cached summary is not a JSON object; running episode %d again", cached, task.index)
+        return None
+    _check_same_task(cached, summary.get("task"), task)
+    episode = summary.get("episode")
+    try:
+        if not isinstance(episode, str):
+            raise EpisodeError(f"the summary names no episode file ({episode!r})", path=cached)
+        load_episode(episode)
+    except (OSError, ValueError) as exc:  # EpisodeError is a ValueError
+        log.warning("%s: its episode does not load (%s); running episode %d again", cached, exc, task.index)
+        return None
+    return summary
+
+
 def run_task(task: Task, out_dir: str | os.PathLike[str]) -> dict[str, Any]:
-    """Run (or load from the cache) one task; returns its summary dict."""
+    """Run one task, or return its cached summary when that and its episode file load
+    (:func:`_cached_summary`; a corrupt cache is redone); returns its summary dict."""
     out = Path(out_dir)
     cached = out / f"{task.key}.json"
-    if cached.exists():
-        summary = json.loads(cached.read_text())
-        _check_same_task(cached, summary.get("task"), task)
+    summary = _cached_summary(task, out)
+    if summary is not None:
         return summary
     ss = np.random.SeedSequence(task.seed, spawn_key=(task.index,))
     robot_rng, human_rng = (np.random.default_rng(s) for s in ss.spawn(2))
     robot = _partner(task.robot, "robot", task, robot_rng)
     human = _partner(task.human, "human", task, human_rng)
-    ep = run_episode(
-        task.scenario, robot, human, max_steps=task.max_steps,
-        meta={"source": "robot", "participants": (task.robot, task.human), "seed": task.seed,
-              "extra": {"task": task.index, "ground_truth": task.ground_truth}},
-    )
+    try:
+        ep = run_episode(
+            task.scenario, robot, human, max_steps=task.max_steps, clock=task.clock,
+            meta={"source": "robot", "participants": (task.robot, task.human), "seed": task.seed,
+                  "extra": {"task": task.index, "ground_truth": task.ground_truth}},
+        )
+    finally:
+        close_partners(robot, human)
     episode_path = save_episode(ep, out / "episodes" / f"{task.key}.npz")
     summary = {**episode_summary(ep), "task": asdict(task), "episode": str(episode_path)}
     atomic_write_text(cached, json.dumps(summary))
@@ -160,12 +274,12 @@ def run_sweep(
     ray_address: str | None = None,
     progress: bool = True,
 ) -> list[dict[str, Any]]:
-    """Run every task (cached ones are read back) and return summaries in task order."""
+    """Run every task and return summaries in task order. Cached tasks are read back; a
+    corrupt cached summary or episode file is named in a warning and its task run again."""
     out = Path(out_dir)
     (out / "episodes").mkdir(parents=True, exist_ok=True)
-    cached = {t.index for t in tasks if (out / f"{t.key}.json").exists()}
-    todo = [t for t in tasks if t.index not in cached]
-    results: dict[int, dict] = {t.index: run_task(t, out) for t in tasks if t.index in cached}
+    results: dict[int, dict] = {t.index: s for t in tasks if (s := _cached_summary(t, out)) is not None}
+    todo = [t for t in tasks if t.index not in results]
     bar = None
     if progress and todo:
         from tqdm.auto import tqdm
@@ -199,8 +313,10 @@ def tasks_for(
     ground_truth: Sequence[str | None] | None = None,
     max_steps: int = MAX_STEPS,
     first_index: int = 0,
+    clock: str = "auto",
 ) -> list[Task]:
     """One task per scenario, indexed from ``first_index`` (several cells can share a sweep)."""
     scenarios = list(scenarios)
     gt = list(ground_truth) if ground_truth is not None else [None] * len(scenarios)
-    return [Task(first_index + i, sc, robot, human, seed, max_steps, g) for i, (sc, g) in enumerate(zip(scenarios, gt))]
+    return [Task(first_index + i, sc, robot, human, seed, max_steps, g, clock)
+            for i, (sc, g) in enumerate(zip(scenarios, gt))]

@@ -6,11 +6,30 @@ from pathlib import Path
 
 import numpy as np
 
-from cocarry.data.dataset import episode_files, load_split
-from cocarry.sim.maps import get_map_set
+from cocarry.data.dataset import SPLITS, episode_files, load_split
+from cocarry.sim.maps import MAP_SET_NAMES, get_map_set
 
-# Short names of the paper's test conditions -> dataset splits.
+# Short names of the paper's test conditions -> dataset splits (``data:holdout``, ``data:unseen``).
 SPLIT_ALIASES = {"holdout": "test_holdout", "unseen": "unseen_map"}
+# ``data:SPLIT`` names a dataset split; ``split:SPLIT`` is the older spelling of the same thing.
+DATA_PREFIXES = ("data:", "split:")
+MAPS_GRAMMAR = (f"a built-in map set ({', '.join(MAP_SET_NAMES)}), a map YAML file, or data:SPLIT "
+                f"(a dataset split with --data DIR: {', '.join(SPLITS)}, or holdout/unseen)")
+
+
+def dataset_split(value: str) -> str | None:
+    """The dataset split that ``value`` names in the ``data:SPLIT`` (or ``split:SPLIT``) form,
+    aliases resolved (``data:unseen`` -> ``unseen_map``); ``None`` when ``value`` has neither
+    prefix. Raises ``ValueError`` naming ``value`` when the split after the prefix is unknown."""
+    prefix = next((p for p in DATA_PREFIXES if value.startswith(p)), None)
+    if prefix is None:
+        return None
+    name = value.removeprefix(prefix)
+    split = SPLIT_ALIASES.get(name, name)
+    if split not in SPLITS:
+        raise ValueError(f"{value!r}: unknown dataset split {name!r}; expected one of "
+                         f"{', '.join(SPLITS)} (or the aliases {', '.join(SPLIT_ALIASES)})")
+    return split
 
 
 def split_scenarios(data_dir: str | Path, split: str, n: int | None = None) -> tuple[list[dict], list[str]]:
@@ -36,12 +55,25 @@ def map_scenarios(map_set: str, n: int, seed: int) -> list[dict]:
 
 
 def resolve_scenarios(maps: str, n: int | None, seed: int, data_dir: str | Path | None) -> tuple[list[dict], list[str | None]]:
-    """``holdout``/``unseen`` (or any split name prefixed ``split:``) read the dataset's
-    demonstrations; anything else is a map set name or a map YAML file."""
-    if maps in SPLIT_ALIASES or maps.startswith("split:"):
-        if data_dir is None:
-            raise ValueError(f"--maps {maps} takes scenarios from a dataset: pass --data DIR")
-        scen, files = split_scenarios(data_dir, maps.removeprefix("split:"), n)
-        return scen, list(files)
-    scen = map_scenarios(maps, 20 if n is None else n, seed)
-    return scen, [None] * len(scen)
+    """Scenarios for ``--maps`` and, per scenario, its ground-truth episode file (or ``None``).
+
+    - a built-in map set name (``train``, ``unseen``, ...) or a map YAML file: ``n`` scenarios
+      (default 20) sampled with ``seed``, no ground truth; ``data_dir`` is not read;
+    - ``data:SPLIT`` (``split:SPLIT`` is a synonym; ``holdout``/``unseen`` alias ``test_holdout``/
+      ``unseen_map``): the scenarios of ``data_dir``'s demonstrations in that split, cycled to
+      ``n`` if given, each with its demonstration file as ground truth.
+
+    Anything else, or ``data:`` without ``data_dir``, raises a one-line ``ValueError`` naming the
+    value and what is accepted."""
+    if maps in MAP_SET_NAMES or Path(maps).is_file():
+        scen = map_scenarios(maps, 20 if n is None else n, seed)
+        return scen, [None] * len(scen)
+    split = dataset_split(maps)
+    if split is None:
+        hint = f"; for the dataset split use data:{maps}" if maps in SPLIT_ALIASES or maps in SPLITS else ""
+        raise ValueError(f"--maps {maps!r} is not {MAPS_GRAMMAR}{hint}")
+    if data_dir is None:
+        raise ValueError(f"--maps {maps} reads the dataset split {split!r}: pass --data DIR "
+                         f"(or a built-in map set as --maps, without data:)")
+    scen, files = split_scenarios(data_dir, split, n)
+    return scen, list(files)

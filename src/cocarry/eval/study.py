@@ -69,15 +69,16 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
-import yaml
 
 from cocarry import __version__
 from cocarry.atomic import atomic_write
 from cocarry.data.episode import Episode, save_episode
 from cocarry.eval.episodes import aggregate, episode_summary
+from cocarry.partners.protocol import PartnerError, check_partner_spec
 from cocarry.sim.maps import get_map_set
 from cocarry.sim.scenario import Scenario
 from cocarry.sim.table_carry import MAX_STEPS
+from cocarry.userfiles import load_yaml_file
 
 FORMAT_VERSION = 1
 HUMAN = "human"  # the condition partner that means the confederate
@@ -315,6 +316,12 @@ def parse_protocol(doc: Any, *, source: str = "<protocol>", base_dir: str | Path
     if not isinstance(raw_conditions, dict) or not raw_conditions:
         raise f.fail("conditions", f"must map condition names to partners, got {raw_conditions!r}")
     conditions = {f.name(c, "conditions"): f.text(p, f"conditions.{c}") for c, p in raw_conditions.items()}
+    for c, partner in conditions.items():
+        if partner != HUMAN:
+            try:  # a wrong partner fails here, not at that condition's first trial
+                check_partner_spec(partner)
+            except PartnerError as exc:
+                raise f.fail(f"conditions.{c}", str(exc)) from None
     blocks = _blocks(f, doc, conditions)
     unused = [c for c in conditions if not any(c in b.trials for b in blocks)]
     if unused:
@@ -348,12 +355,10 @@ def parse_protocol(doc: Any, *, source: str = "<protocol>", base_dir: str | Path
 
 
 def load_protocol(path: str | os.PathLike[str]) -> Protocol:
-    """Read and check a protocol file (:class:`StudyError` / FileNotFoundError)."""
+    """Read and check a protocol file: :class:`StudyError` naming the file when it is missing,
+    a directory, not YAML text (:func:`cocarry.userfiles.load_yaml_file`) or a bad protocol."""
     path = Path(path)
-    try:
-        doc = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except yaml.YAMLError as exc:
-        raise StudyError(f"{path}: not valid YAML ({exc})") from None
+    doc = load_yaml_file(path, "study protocol (YAML)", StudyError)
     return parse_protocol(doc, source=str(path), base_dir=path.parent)
 
 
@@ -647,35 +652,130 @@ def trial_record(protocol: Protocol, plan: Plan, trial: PlannedTrial, responses:
 # -- loading a study ---------------------------------------------------------------------
 
 
-_RECORD_FIELDS = {"participant": str, "trial": int, "map_set": str, "block": str, "condition": str,
-                  "partner_type": str, "answer": dict, "likert": dict, "episode": dict}
-_EPISODE_FIELDS = ("success", "outcome", "duration_s", "interaction_force_mean_abs", "fluency")
+@dataclass(frozen=True)
+class _Num:
+    """Schema node: a finite number (not a bool) >= ``low``; ``integer`` asks for an int."""
+
+    low: float = 0
+    integer: bool = False
+
+
+@dataclass(frozen=True)
+class _OneOf:
+    """Schema node: one of ``choices``."""
+
+    choices: tuple[Any, ...]
+
+
+@dataclass(frozen=True)
+class _Each:
+    """Schema node: a JSON object (``mapping=True``, string keys) or a list whose every value
+    matches ``item``."""
+
+    item: Any
+    mapping: bool = True
+
+
+# The trial record as the analysis reads it (trial_record writes more). A dict is an object
+# whose keys must match (a key starting with "?" may be absent); str / bool are exact types.
+_OUTCOMES = ("success", "obstacle", "wall", "timeout")
+RECORD_SCHEMA: dict[str, Any] = {
+    "participant": str, "trial": _Num(1, integer=True), "map_set": str, "block": str, "condition": str,
+    "partner_type": _OneOf(PARTNER_TYPES),
+    "answer": {"partner": _OneOf(PARTNER_TYPES), "response_time_s": _Num(0)},
+    "likert": _Each({"value": _Num(1, integer=True), "?scale": _Num(2, integer=True), "?response_time_s": _Num(0)}),
+    "episode": {"success": bool, "outcome": _OneOf(_OUTCOMES), "duration_s": _Num(0),
+                "interaction_force_mean_abs": _Num(0), "?interaction_force_p95_abs": _Num(0),
+                "fluency": {k: _Num(0) for k in ("robot_idle", "human_idle", "functional_delay", "concurrent")}},
+}
+# The parts of a participant's plan.json that the analysis reads (Plan.from_dict checks the rest).
+PLAN_SCHEMA: dict[str, Any] = {
+    "participant": str, "trials": _Each(dict, mapping=False),
+    "protocol": {"conditions": _Each(str), "blocks": _Each({"name": str}, mapping=False)},
+}
+
+
+def _schema_error(value: Any, node: Any, where: str) -> str | None:
+    """Why ``value`` does not match schema ``node`` ("field 'a.b' must be ..."), or None."""
+    if isinstance(node, dict):
+        if not isinstance(value, dict):
+            return f"field {where!r} must be an object, got {value!r}" if where else "must be a JSON object"
+        for key, sub in node.items():
+            name = key.removeprefix("?")
+            path = f"{where}.{name}" if where else name
+            if name not in value:
+                if key.startswith("?"):
+                    continue
+                return f"field {path!r} is missing"
+            problem = _schema_error(value[name], sub, path)
+            if problem:
+                return problem
+        return None
+    if isinstance(node, _Each):
+        kind = dict if node.mapping else list
+        if not isinstance(value, kind):
+            return f"field {where!r} must be {'an object' if node.mapping else 'a list'}, got {value!r}"
+        items = value.items() if node.mapping else enumerate(value)
+        for key, item in items:
+            problem = _schema_error(item, node.item, f"{where}.{key}" if node.mapping else f"{where}[{key}]")
+            if problem:
+                return problem
+        return None
+    if isinstance(node, _OneOf):
+        return None if value in node.choices else f"field {where!r} must be one of {node.choices}, got {value!r}"
+    if isinstance(node, _Num):
+        kinds = (int,) if node.integer else (int, float)
+        ok = not isinstance(value, bool) and isinstance(value, kinds) and math.isfinite(value) and value >= node.low
+        what = "an integer" if node.integer else "a number"
+        return None if ok else f"field {where!r} must be {what} >= {node.low:g}, got {value!r}"
+    if node is bool or node is str:
+        ok = isinstance(value, node) and (node is bool or value != "")
+        return None if ok else f"field {where!r} must be {'true or false' if node is bool else 'a non-empty string'}, got {value!r}"
+    if isinstance(node, type):
+        return None if isinstance(value, node) else f"field {where!r} must be a {node.__name__}, got {value!r}"
+    raise TypeError(f"bad schema node {node!r}")
 
 
 def check_record(record: Any, source: str) -> dict[str, Any]:
-    """A trial record with the fields the analysis reads (StudyError naming the file and field)."""
-    if not isinstance(record, dict):
-        raise StudyError(f"{source}: a trial record must be a JSON object")
-    for key, kind in _RECORD_FIELDS.items():
-        if not isinstance(record.get(key), kind) or isinstance(record.get(key), bool):
-            raise StudyError(f"{source}: field {key!r} must be a {kind.__name__}, got {record.get(key)!r}")
-    if record["partner_type"] not in PARTNER_TYPES:
-        raise StudyError(f"{source}: field 'partner_type' must be one of {PARTNER_TYPES}, got {record['partner_type']!r}")
-    answer = record["answer"]
-    if answer.get("partner") not in PARTNER_TYPES:
-        raise StudyError(f"{source}: field 'answer.partner' must be one of {PARTNER_TYPES}, got {answer.get('partner')!r}")
-    rt = answer.get("response_time_s")
-    if isinstance(rt, bool) or not isinstance(rt, (int, float)) or not rt >= 0:
-        raise StudyError(f"{source}: field 'answer.response_time_s' must be a number >= 0, got {rt!r}")
-    missing = [k for k in _EPISODE_FIELDS if k not in record["episode"]]
-    if missing:
-        raise StudyError(f"{source}: field 'episode.{missing[0]}' is missing")
+    """A trial record that matches :data:`RECORD_SCHEMA` (with Likert values within their
+    scale); StudyError naming ``source`` and the first bad field otherwise."""
+    problem = _schema_error(record, RECORD_SCHEMA, "")
+    if problem is None:
+        for item, answer in record["likert"].items():
+            if answer["value"] > answer.get("scale", 9):
+                problem = f"field 'likert.{item}.value' is {answer['value']}, above its scale {answer['scale']}"
+                break
+    if problem:
+        raise StudyError(f"{source}: {problem}" if problem.startswith("field") else f"{source}: a trial record {problem}")
     return record
+
+
+def check_plan(plan: Any, source: str) -> dict[str, Any]:
+    """A stored plan that :meth:`Plan.from_dict` reads and that matches :data:`PLAN_SCHEMA`;
+    StudyError naming ``source`` otherwise."""
+    problem = _schema_error(plan, PLAN_SCHEMA, "")
+    if problem:
+        raise StudyError(f"{source}: {problem}" if problem.startswith("field") else f"{source}: a plan {problem}")
+    Plan.from_dict(plan, source)
+    return plan
+
+
+def _read_json(path: Path) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise StudyError(f"{path}: not valid JSON ({' '.join(str(exc).split())})") from None
+    except OSError as exc:
+        raise StudyError(f"{path}: cannot read ({exc.strerror or exc})") from None
 
 
 def load_study(directory: str | os.PathLike[str]) -> tuple[list[dict[str, Any]], dict[str, dict[str, Any]]]:
     """All trial records under ``directory`` (a study's --out folder, or one participant's
-    folder) and each participant's plan (as stored). Sorted by participant, then trial."""
+    folder) and each participant's plan (as stored). Sorted by participant, then trial.
+
+    Every plan must pass :func:`check_plan` and every record :func:`check_record`, belong to
+    its folder's participant, and have a trial number of that plan given only once; otherwise
+    one StudyError lists every bad file with its problem (nothing is analysed half)."""
     root = Path(directory)
     if not root.is_dir():
         raise FileNotFoundError(f"study folder {root} does not exist")
@@ -684,19 +784,39 @@ def load_study(directory: str | os.PathLike[str]) -> tuple[list[dict[str, Any]],
         raise StudyError(f"{root}: no participant folders (with {PLAN_FILE}) found")
     records: list[dict[str, Any]] = []
     plans: dict[str, dict[str, Any]] = {}
+    problems: list[str] = []
+    seen: dict[tuple[str, int], Path] = {}
     for folder in folders:
         try:
-            plan = json.loads((folder / PLAN_FILE).read_text(encoding="utf-8"))
-        except json.JSONDecodeError as exc:
-            raise StudyError(f"{folder / PLAN_FILE}: not valid JSON ({exc})") from None
-        plans[str(plan.get("participant", folder.name))] = plan
+            plan = check_plan(_read_json(folder / PLAN_FILE), str(folder / PLAN_FILE))
+        except StudyError as exc:
+            problems.append(str(exc))
+            continue
+        participant = plan["participant"]
+        if participant in plans:
+            problems.append(f"{folder / PLAN_FILE}: participant {participant!r} has another folder too")
+            continue
+        plans[participant] = plan
         for path in sorted(folder.glob("trial-*.json")):
             if not _TRIAL_FILE.fullmatch(path.name):
                 continue
             try:
-                records.append(check_record(json.loads(path.read_text(encoding="utf-8")), str(path)))
-            except json.JSONDecodeError as exc:
-                raise StudyError(f"{path}: not valid JSON ({exc})") from None
+                record = check_record(_read_json(path), str(path))
+                if record["participant"] != participant:
+                    raise StudyError(f"{path}: a record of participant {record['participant']!r} in the folder "
+                                     f"of {participant!r}")
+                if record["trial"] > len(plan["trials"]):
+                    raise StudyError(f"{path}: trial {record['trial']} is not in the plan "
+                                     f"({len(plan['trials'])} trials)")
+                key = (participant, record["trial"])
+                if key in seen:
+                    raise StudyError(f"{path}: trial {record['trial']} of {participant!r} is also in {seen[key]}")
+                seen[key] = path
+                records.append(record)
+            except StudyError as exc:
+                problems.append(str(exc))
+    if problems:
+        raise StudyError(f"{len(problems)} bad study file(s): " + "; ".join(problems))
     records.sort(key=lambda r: (r["participant"], r["trial"]))
     return records, plans
 

@@ -7,8 +7,11 @@ checkpoints and training.
 - :mod:`.fast`: the numba inference path the planners use.
 - :mod:`.motion`: :class:`MotionModel` (``rollout``) and :class:`IncrementalState`
   (``observe`` one pose per frame, then ``rollout``).
-- :mod:`.checkpoint`: :func:`load_model` (``None`` = the shipped checkpoint), saving,
-  compatibility checks.
+- :mod:`.checkpoint`: :func:`load_model` (``None`` = the shipped checkpoint; ``"paper"`` = the
+  paper authors' model), saving, compatibility checks.
+- :mod:`.paper`: the paper authors' VRNN, trained on real people (:class:`.paper.PaperVRNN`,
+  their feature convention, :class:`.paper.PaperMotionModel`); :mod:`.reference` imports their
+  Lightning checkpoint (``cocarry model import-reference``).
 - :mod:`.windows`, :mod:`.training`: training windows and the training loop (``cocarry train``).
 """
 

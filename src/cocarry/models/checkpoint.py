@@ -11,6 +11,15 @@ directory (its ``best.pt``, else ``last.pt``). A checkpoint that does not fit th
 unknown format, a config this version cannot build, parameters whose shapes disagree with
 the config -- raises :class:`CheckpointError` naming the file and each mismatch, never a bare
 matrix-shape error at the first forward pass.
+
+Architectures: a checkpoint without an ``"architecture"`` key is cocarry's own :class:`VRNN`;
+``"architecture": "paper-vrnn"`` holds the paper authors' network (:mod:`.paper`, made by
+:mod:`.reference`) with the authors' parameter names (its :class:`VRNNConfig` must pass
+:func:`~.paper.config_problems`).
+
+Built-in names: wherever a model is accepted, ``default`` and ``paper`` (:data:`BUILTIN`) name
+the checkpoints shipped in the package (a file or directory of that name needs a path such as
+``./paper``).
 """
 
 from __future__ import annotations
@@ -20,7 +29,7 @@ import os
 from contextlib import ExitStack
 from importlib import resources
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import torch
 
@@ -28,21 +37,26 @@ from cocarry.atomic import atomic_write
 
 from . import features as feat
 from .motion import MotionModel
+from .paper import ARCHITECTURE as PAPER_ARCHITECTURE
+from .paper import PaperMotionModel, PaperVRNN, config_problems
 from .vrnn import VRNN, VRNNConfig
 
 FORMAT = "cocarry-vrnn"
 FORMAT_VERSION = 1
 DEFAULT_NAME = "vrnn_default.pt"
 BEST, LAST = "best.pt", "last.pt"
+# model name -> packaged file: cocarry's synthetic-data model, and the paper authors' model
+# trained on real people (converted from their checkpoint; licence in PAPER_MODEL_LICENSE.txt)
+BUILTIN = {"default": DEFAULT_NAME, "paper": "vrnn_paper.pt"}
 
 
 class CheckpointError(ValueError):
     """A checkpoint that cannot be used; the message names the file and the mismatch."""
 
 
-def default_checkpoint() -> resources.abc.Traversable:
-    """The checkpoint shipped inside the package."""
-    return resources.files("cocarry") / "checkpoints" / DEFAULT_NAME
+def default_checkpoint(name: str = "default") -> resources.abc.Traversable:
+    """The checkpoint shipped inside the package under a :data:`BUILTIN` name."""
+    return resources.files("cocarry") / "checkpoints" / BUILTIN[name]
 
 
 def model_payload(net: VRNN, meta: Mapping[str, Any] | None = None) -> dict[str, Any]:
@@ -95,37 +109,80 @@ def _model_part(obj: Mapping[str, Any], where: str) -> Mapping[str, Any]:
 
 def build_net(obj: Mapping[str, Any], where: str = "checkpoint",
               expect: Mapping[str, Any] | None = None) -> tuple[VRNN, dict[str, Any]]:
-    """The VRNN and meta of a checkpoint dict, after checking that it fits this code (and
-    the config values in ``expect``, e.g. ``{"frame_skip": 1}``)."""
-    obj = _model_part(obj, where)
-    try:
-        config = VRNNConfig.from_dict(obj["config"], where=f"{where}: config")
-    except (TypeError, ValueError) as exc:
-        raise CheckpointError(f"{where}: incompatible config: {exc}") from None
+    """The VRNN and meta of a checkpoint dict of cocarry's own architecture, after checking
+    that it fits this code (and the config values in ``expect``, e.g. ``{"frame_skip": 1}``)."""
+    return _build(obj, where, expect, "vrnn")
+
+
+def _own_dims(config: VRNNConfig) -> list[str]:
     problems = []
     for name, have in (("x_dim", feat.N_FEATURES), ("y_dim", feat.N_TARGETS)):
         if getattr(config, name) != have:
             problems.append(f"config {name}={getattr(config, name)} but this cocarry's model uses {have} "
                             f"({'input features' if name == 'x_dim' else 'predicted values'} per step)")
+    return problems
+
+
+# architecture -> (network class, why a config does not fit it, motion-model class)
+_ARCHITECTURES: dict[str, tuple[Callable[[VRNNConfig], torch.nn.Module], Callable[[VRNNConfig], list[str]],
+                                Callable[..., MotionModel]]] = {
+    "vrnn": (VRNN, _own_dims, MotionModel),
+    PAPER_ARCHITECTURE: (PaperVRNN, config_problems, PaperMotionModel),
+}
+
+
+def _architecture(obj: Mapping[str, Any], where: str) -> str:
+    arch = obj.get("architecture", "vrnn")
+    if arch not in _ARCHITECTURES:
+        raise CheckpointError(f"{where}: unknown model architecture {arch!r}; this cocarry reads {sorted(_ARCHITECTURES)}")
+    return arch
+
+
+def _build(obj: Mapping[str, Any], where: str, expect: Mapping[str, Any] | None,
+           architecture: str) -> tuple[Any, dict[str, Any]]:
+    obj = _model_part(obj, where)
+    arch = _architecture(obj, where)
+    if arch != architecture:
+        raise CheckpointError(f"{where}: holds a {arch!r} model, expected {architecture!r}")
+    make, fits, _ = _ARCHITECTURES[arch]
+    try:
+        config = VRNNConfig.from_dict(obj["config"], where=f"{where}: config")
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{where}: incompatible config: {exc}") from None
+    problems = fits(config)
     for name, want in (expect or {}).items():
         if getattr(config, name, None) != want:
             problems.append(f"config {name}={getattr(config, name, None)!r}, expected {want!r}")
-    net = VRNN(config)
     if not problems:
-        want_shapes = {k: tuple(v.shape) for k, v in net.state_dict().items()}
-        state = obj["state_dict"]
-        for key in sorted(set(want_shapes) - set(state)):
-            problems.append(f"parameter {key!r} is missing")
-        for key in sorted(set(state) - set(want_shapes)):
-            problems.append(f"unexpected parameter {key!r}")
-        for key in sorted(set(state) & set(want_shapes)):
-            have = tuple(state[key].shape) if isinstance(state[key], torch.Tensor) else None
-            if have != want_shapes[key]:
-                problems.append(f"parameter {key!r} has shape {have}, the config {config.to_dict()} needs {want_shapes[key]}")
+        net = make(config)
+        problems = _state_problems(net, obj["state_dict"], config.to_dict())
     if problems:
         raise CheckpointError(f"{where}: incompatible checkpoint: " + "; ".join(problems))
     net.load_state_dict(obj["state_dict"])
     return net.eval(), dict(obj.get("meta") or {})
+
+
+def _state_problems(net: torch.nn.Module, state: Mapping[str, Any], config: Mapping[str, Any]) -> list[str]:
+    """Each parameter of ``state`` that is missing, unexpected or misshapen for ``net``."""
+    problems = []
+    want_shapes = {k: tuple(v.shape) for k, v in net.state_dict().items()}
+    for key in sorted(set(want_shapes) - set(state)):
+        problems.append(f"parameter {key!r} is missing")
+    for key in sorted(set(state) - set(want_shapes)):
+        problems.append(f"unexpected parameter {key!r}")
+    for key in sorted(set(state) & set(want_shapes)):
+        have = tuple(state[key].shape) if isinstance(state[key], torch.Tensor) else None
+        if have != want_shapes[key]:
+            problems.append(f"parameter {key!r} has shape {have}, the config {dict(config)} needs {want_shapes[key]}")
+    return problems
+
+
+def build_model(obj: Mapping[str, Any], where: str = "checkpoint", expect: Mapping[str, Any] | None = None,
+                threads: int | None = None) -> MotionModel:
+    """The motion model of a checkpoint dict of any architecture (module docstring)."""
+    arch = _architecture(_model_part(obj, where), where)
+    net, meta = _build(obj, where, expect, arch)
+    return _ARCHITECTURES[arch][2](net, meta, threads)
 
 
 def resolve(path: str | os.PathLike[str]) -> Path:
@@ -141,12 +198,16 @@ def resolve(path: str | os.PathLike[str]) -> Path:
 
 def load_model(path: str | os.PathLike[str] | None = None, *, threads: int | None = None,
                expect: Mapping[str, Any] | None = None) -> MotionModel:
-    """The motion model in ``path`` (file or run directory); None loads the checkpoint shipped
-    with cocarry. ``expect``: config values the caller relies on (mismatch -> error)."""
+    """The motion model in ``path`` (file or run directory, or a :data:`BUILTIN` name); None
+    loads the default checkpoint shipped with cocarry. ``expect``: config values the caller
+    relies on (mismatch -> error)."""
+    name = "default" if path is None else str(path) if str(path) in BUILTIN else None
     with ExitStack() as stack:
-        file = stack.enter_context(resources.as_file(default_checkpoint())) if path is None else resolve(path)
-        if path is None and not Path(file).is_file():
-            raise CheckpointError(f"{file}: the default checkpoint is missing from this installation")
-        net, meta = build_net(read_checkpoint(file), str(file), expect)
-    meta.setdefault("checkpoint", str(file))
-    return MotionModel(net, meta, threads)
+        file = stack.enter_context(resources.as_file(default_checkpoint(name))) if name else resolve(path)
+        if name and not Path(file).is_file():
+            raise CheckpointError(f"{file}: the {name!r} checkpoint is missing from this installation")
+        model = build_model(read_checkpoint(file), str(file), expect, threads)
+    model.meta.setdefault("checkpoint", str(file))
+    if name:
+        model.meta.setdefault("name", name)
+    return model

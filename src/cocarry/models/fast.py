@@ -19,7 +19,10 @@ overhead (~45 small ops per step). The rewrite removes it:
 - the matmuls, ~113k multiply-adds per candidate and step and nearly all of the work, are
   register tiles written in LLVM IR (:mod:`.kernels`): 40-44 GFLOP/s on this model's wide
   products against 24-29 for the loop-based kernel they replace, on a core whose ceiling is
-  ~46 (Zen 1: one 8-wide FMA per cycle). One thread's 64 x 90 rollout went from ~48 to ~34 ms;
+  ~46 (Zen 1: one 8-wide FMA per cycle). One thread's 64 x 90 rollout went from ~48 to ~34 ms.
+  Where numba compiles for AVX-512 the widest tile is 8 rows x 32 columns of 16-float vectors,
+  with bitwise the same results;
+- the last step's recurrence (phi_x, GRU, next gates) is skipped: no step follows it;
 - the candidates are independent, so a rollout is split into chunks run on separate threads
   (the kernel releases the GIL; the calling thread runs one chunk itself) with no
   synchronisation between steps.
@@ -76,7 +79,7 @@ class Weights(NamedTuple):
     bph: np.ndarray
     wd2: np.ndarray  # (c, c) decoder layer 2
     bd2: np.ndarray
-    wdo: np.ndarray  # (c, 4) decoder output, de-standardised to raw changes
+    wdo: np.ndarray  # (c, 4) decoder output, de-standardised to raw changes; (c, 8): the whole next input
     bdo: np.ndarray
     wq: np.ndarray  # (e, c + 3r) phi_z -> [decoder layer 1 | GRU layer 1 input gates]
     bq: np.ndarray  # [0 (the decoder's layer-1 bias is in btop) | GRU layer 1 input-gate bias]
@@ -215,7 +218,9 @@ def _top_products(h_top, wtop, btop, gh_top, first, rest):
 def _rollout_chunk(w, h0, state0, goal, obstacles, noise, out):
     """Prior rollout of noise.shape[0] candidates from the encoded state h0 (L, r) and
     state0 = [x, y, cos, sin] of the last pose and the last change; writes poses (B, N, 3)
-    into ``out``."""
+    into ``out``. A decoder of 4 outputs gives the change (the next input's ego features are
+    computed from the new pose); one of 8 forecasts the whole next input, which is fed back
+    as it is (the paper's model, :mod:`.paper`)."""
     (wx1, bx1, wx2, bx2, wz1, bz1, wz2, bz2, wp2, bp2, wph, bph, wd2, bd2, wdo, bdo,
      wq, bq, wgx, _bg1, wmid, bmid, wtop, btop, _we1, _wtop_enc, _btop_enc, _we2, _be2, _wem, _bem, _wzg,
      residual) = w
@@ -245,7 +250,8 @@ def _rollout_chunk(w, h0, state0, goal, obstacles, noise, out):
     pz = np.empty((n_b, e), f32)
     d1 = np.empty((n_b, c), f32)
     d2 = np.empty((n_b, c), f32)
-    ch = np.empty((n_b, 4), f32)
+    ch = np.empty((n_b, wdo.shape[1]), f32)
+    feedback = wdo.shape[1] == 8  # the decoder forecasts all 8 inputs (the paper's model): feed them back
     xr = np.empty((n_b, 8), f32)
     c1 = np.empty((n_b, e), f32)
     px = np.empty((n_b, e), f32)
@@ -277,7 +283,12 @@ def _rollout_chunk(w, h0, state0, goal, obstacles, noise, out):
             out[i, t, 1] = pose[i, 1]
             th = math.atan2(pose[i, 3], pose[i, 2])
             out[i, t, 2] = th + TWO_PI if th < 0.0 else th
-            _ego_features(pose[i, 0], pose[i, 1], pose[i, 2], pose[i, 3], goal, obstacles, xr[i])
+            if feedback:
+                xr[i, 4:] = ch[i, 4:]
+            else:
+                _ego_features(pose[i, 0], pose[i, 1], pose[i, 2], pose[i, 3], goal, obstacles, xr[i])
+        if t == n_t - 1:  # the last pose is out: no recurrence for a step that never comes
+            break
         # phi_x -> recurrence
         matmul(xr, wx1, bx1, c1, True)
         matmul(c1, wx2, bx2, px, True)
@@ -325,6 +336,18 @@ def _encode(w, h, x):
         matmul(pz, wzg, gi[0], gi[0], False)
         _gru_stack(gi, gh, h, wmid, bmid)
         _top_products(h[n_layers - 1], wtop_enc, btop_enc, gh[n_layers - 1], none, eh)
+
+
+@nb.njit(cache=True, nogil=True)
+def ar1_filter(draws, rho, scale):
+    """In place along axis 1 of draws (n, T, z): e_t = scale * w_t + rho * e_(t-1) for t >= 1,
+    e_0 = w_0, each step rounded as ``scipy.signal.lfilter([1], [1, -rho])`` of the scaled
+    draws in float32 rounds it (no fused multiply-add), so the two agree bitwise."""
+    n, t, z = draws.shape
+    for i in range(n):
+        for j in range(1, t):
+            for k in range(z):
+                draws[i, j, k] = draws[i, j, k] * scale + rho * draws[i, j - 1, k]
 
 
 # ----------------------------------------------------------------------------- engine

@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import numba as nb
 import numpy as np
-from llvmlite import ir
+from llvmlite import binding, ir
 from numba import types
-from numba.core import cgutils
+from numba.core import cgutils, config
 from numba.core.errors import TypingError
 from numba.extending import intrinsic, overload
 
@@ -49,9 +49,9 @@ def _address(builder, arr, ndim, row, col):
 
 def _emit_tile(builder, arrays, ndims, i, j, rows, width, k_dim, relu):
     """IR for out[i:i+rows, j:j+width] = init[i:i+rows, j:j+width] + a[i:i+rows] @ w[:, j:j+width],
-    ReLU'd if ``relu`` (an i1); ``arrays`` = (a, w, init, out), width 16, 8 or 4."""
+    ReLU'd if ``relu`` (an i1); ``arrays`` = (a, w, init, out), width one of _WIDTHS."""
     a, w, init, out = arrays
-    lanes = min(width, 8)
+    lanes = min(width, _LANES)
     vec = ir.VectorType(_F32, lanes)
     vptr, fptr = vec.as_pointer(), _F32.as_pointer()
     fma = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec, [vec] * 3), f"llvm.fma.v{lanes}f32")
@@ -86,6 +86,26 @@ def _emit_tile(builder, arrays, ndims, i, j, rows, width, k_dim, relu):
 _TILE_ROWS = {16: 4, 8: 8, 4: 8}
 
 
+def _has_avx512() -> bool:
+    """Whether numba compiles for a CPU with 512-bit vectors (the host, or NUMBA_CPU_FEATURES)."""
+    features = config.CPU_FEATURES
+    if features is None:
+        if config.CPU_NAME is not None:  # a named target without features: assume none
+            return False
+        binding.initialize_native_target()
+        features = binding.get_host_cpu_features().flatten()
+    return "+avx512f" in features.split(",")
+
+
+# With AVX-512 (32 vector registers of 16 floats) the widest tile is 8 rows x 32 columns: 16
+# accumulators, two weight vectors and a broadcast. Each output is still one chain of FMAs
+# over k in order, so results are bitwise the same as with the 8-float tiles.
+if _has_avx512():
+    _LANES, _WIDTHS, _TILE_ROWS = 16, (32, 16, 8, 4), {32: 8, **_TILE_ROWS}
+else:
+    _LANES, _WIDTHS = 8, (16, 8, 4)
+
+
 def _emit_strip(builder, arrays, ndims, n, j, width, k_dim, relu):
     """IR for the columns j:j+width of all n rows: tiles of _TILE_ROWS[width] rows, then the
     rows left over one at a time."""
@@ -100,8 +120,9 @@ def _emit_strip(builder, arrays, ndims, n, j, width, k_dim, relu):
 @intrinsic
 def _matmul_vec(typingctx, a, w, init, out, relu):
     """out[:, :m4] = init + a @ w (m4: the columns rounded down to a multiple of 4) by strips
-    of 16 columns, then at most one of 8 and one of 4; each strip's weights stay in L1 while
-    its rows pass (in the rollout ~0.5% faster than row blocks that sweep all the columns).
+    of the widest tile (16 columns; 32 with AVX-512), then at most one of each narrower width;
+    each strip's weights stay in L1 while its rows pass (in the rollout ~0.5% faster than row
+    blocks that sweep all the columns).
     The caller checks shapes and unit column strides: there are no bounds checks."""
     for arg in (a, w, init, out):
         if not isinstance(arg, types.Array) or arg.dtype != types.float32:
@@ -113,10 +134,11 @@ def _matmul_vec(typingctx, a, w, init, out, relu):
         ndims = [t.ndim for t in signature.args[:4]]
         k_dim = cgutils.unpack_tuple(builder, arrays[0].shape, 2)[1]
         n, m = cgutils.unpack_tuple(builder, arrays[3].shape, 2)
-        j = builder.and_(m, cgutils.intp_t(-16))
-        with cgutils.for_range_slice(builder, cgutils.intp_t(0), j, cgutils.intp_t(16)) as (j16, _):
-            _emit_strip(builder, arrays, ndims, n, j16, 16, k_dim, args[4])
-        for width in (8, 4):
+        top = _WIDTHS[0]
+        j = builder.and_(m, cgutils.intp_t(-top))
+        with cgutils.for_range_slice(builder, cgutils.intp_t(0), j, cgutils.intp_t(top)) as (j0, _):
+            _emit_strip(builder, arrays, ndims, n, j0, top, k_dim, args[4])
+        for width in _WIDTHS[1:]:
             fits = builder.icmp_signed(">=", builder.sub(m, j), cgutils.intp_t(width))
             with builder.if_then(fits):
                 _emit_strip(builder, arrays, ndims, n, j, width, k_dim, args[4])

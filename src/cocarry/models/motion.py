@@ -27,7 +27,7 @@ import torch
 from cocarry.sim.scenario import Scenario
 
 from . import features as feat
-from .fast import FastVRNN
+from .fast import FastVRNN, ar1_filter
 from .vrnn import VRNN
 
 
@@ -85,6 +85,11 @@ class MotionModel:
         poses = feat.subsample(_as_poses(history), self.frame_skip)[-(self.history_steps + 1):]
         if len(poses) < 2:
             return np.zeros((0, feat.N_FEATURES))
+        return self.step_features(poses, scenario)
+
+    def step_features(self, poses: np.ndarray, scenario: Scenario) -> np.ndarray:
+        """(N, 8) model inputs of the N model steps between poses (N + 1, 3): this model's
+        feature convention (:func:`.features.step_features`; another architecture may differ)."""
         return feat.step_features(poses, scenario)
 
     def encode(self, history: np.ndarray, scenario: Scenario) -> Context:
@@ -121,12 +126,8 @@ class MotionModel:
         if rng is None:
             raise ValueError("rollout needs rng (a numpy Generator or seed) or explicit noise")
         draws = np.random.default_rng(rng).standard_normal(shape, dtype=np.float32)
-        if correlation > 0.0:  # the recurrence as one IIR filter along the horizon (no step loop)
-            from scipy.signal import lfilter
-
-            rho = np.float32(correlation)
-            draws[:, 1:] *= np.float32(math.sqrt(1.0 - correlation**2))
-            draws = lfilter(np.ones(1, np.float32), np.array([1.0, -rho], np.float32), draws, axis=1)
+        if correlation > 0.0:  # the recurrence in place, in float32 (one compiled loop)
+            ar1_filter(draws, np.float32(correlation), np.float32(math.sqrt(1.0 - correlation**2)))
         return draws
 
     def rollout_from(self, context: Context, scenario: Scenario, n_samples: int, horizon: int, *,
@@ -210,7 +211,7 @@ class IncrementalState:
         k, n_slots = self._k, self._slots
         self._recent = (self._recent + [pose])[-(k + 1):]
         if t >= k:
-            x = feat.step_features(np.stack([self._recent[0], pose]), self.scenario)
+            x = self.model.step_features(np.stack([self._recent[0], pose]), self.scenario)
             self._change = x[0, : feat.N_TARGETS]
             starts = np.arange(t - k, max(t - n_slots, 0) - 1, -k)  # encodings in phase with t
             idx = starts % n_slots

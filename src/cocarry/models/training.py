@@ -67,6 +67,7 @@ import yaml
 from cocarry.atomic import atomic_write_text
 from cocarry.data.dataset import load_split, train_val_split
 from cocarry.data.episode import Episode
+from cocarry.userfiles import load_yaml_file
 
 from . import features as feat
 from .checkpoint import LAST, BEST, model_payload, read_checkpoint, save_model, save_torch
@@ -214,12 +215,9 @@ def load_config(path: str | os.PathLike[str]) -> TrainConfig:
     missing keys keep their defaults."""
     if not Path(path).exists() and str(path) in presets():
         path = PRESETS_DIR / f"{path}.yaml"
-    try:
-        data = yaml.safe_load(Path(path).read_text(encoding="utf-8")) or {}
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot read config ({exc}); packaged presets: {', '.join(presets())}") from None
-    except yaml.YAMLError as exc:
-        raise ValueError(f"{path}: invalid YAML ({exc})") from None
+    if not Path(path).exists():
+        raise ValueError(f"{path}: cannot read config (no such file); packaged presets: {', '.join(presets())}")
+    data = load_yaml_file(path, "training config (YAML)") or {}
     return TrainConfig.from_dict(data, where=str(path))
 
 

@@ -14,6 +14,12 @@ look the same to the episode runner::
 moves. A partner that sets ``wants_partner_force = True`` also gets ``partner_force``, the
 other agent's last applied action as a force sensor at its handle would read it (planners).
 
+A partner may also have ``close()``, called by whoever made it once it is done (planners that
+plan on a background thread stop it there); :func:`close_partners` calls it where present. A
+partner whose ``realtime`` attribute is true plans in wall-clock time apart from ``act``; the
+episode runner then paces its episodes at 30 Hz (:mod:`cocarry.data.pacing`). One with
+``planning_stats()`` has that dict stored with each real-time episode.
+
 ``role`` says which handle it holds: "robot" = player 1 (triangle end), "human" = player 2
 (circle end). Partners are named on the command line either by a built-in name (see
 :data:`BUILTIN_PARTNERS`) or by import path ``package.module:factory``, either optionally
@@ -47,9 +53,11 @@ BUILTIN_PARTNERS: dict[str, str] = {
     "follower": "cocarry.partners.basic:follower",
     "sim-human": "cocarry.partners.simulated:sim_human",
     "rrt": "cocarry.planners.rrt:rrt",
+    "rrt-offline": "cocarry.planners.rrt:rrt_offline",
     "rrt-central": "cocarry.planners.rrt:rrt_central",
     "vrnn": "cocarry.planners.vrnn_planner:vrnn",
     "vrnn-offline": "cocarry.planners.vrnn_planner:vrnn_offline",
+    "paper-human": "cocarry.partners.paper_human:paper_human",
 }
 
 
@@ -64,9 +72,11 @@ def resolve_factory(spec: str) -> PartnerFactory:
         names = ", ".join(sorted(BUILTIN_PARTNERS))
         raise PartnerError(f"unknown partner {spec!r}: use one of [{names}] or an import path 'package.module:factory'")
     module_name, _, attr = target.partition(":")
+    if not module_name or not attr:
+        raise PartnerError(f"partner {spec!r}: an import path reads 'package.module:factory'")
     try:
         module = importlib.import_module(module_name)
-    except ImportError as exc:
+    except (ImportError, ValueError) as exc:  # ValueError: a relative or malformed module name
         raise PartnerError(f"partner {spec!r}: cannot import module {module_name!r} ({exc})") from exc
     factory = getattr(module, attr, None)
     if not callable(factory):
@@ -74,18 +84,55 @@ def resolve_factory(spec: str) -> PartnerFactory:
     return factory
 
 
-def split_spec(spec: str) -> tuple[str, dict[str, Any]]:
-    """``"name?key=value&key=value"`` -> (name, options); values are read as YAML scalars, so
-    ``n_candidates=32`` is an int and ``realtime=false`` a bool."""
-    import yaml
+def check_factory(factory: Callable[..., Any], spec: str, options: dict[str, Any] | None = None) -> None:
+    """Raise :class:`PartnerError` unless ``factory`` can be called as
+    ``factory(role, rng, **options)``: its signature (read with :func:`inspect.signature`,
+    without calling it) names at least two positional parameters and accepts ``options``.
+    This keeps callables that are no partner factory (``os:system``) from ever being called."""
+    import inspect
 
+    try:
+        sig = inspect.signature(factory)
+    except (TypeError, ValueError):
+        raise PartnerError(f"partner {spec!r} is not a partner factory: its signature cannot be read; "
+                           "expected factory(role, rng, **options)") from None
+    positional = [p for p in sig.parameters.values()
+                  if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+    if len(positional) < 2:
+        raise PartnerError(f"partner {spec!r} is not a partner factory: its signature is {sig}, "
+                           "expected factory(role, rng, **options)")
+    try:
+        sig.bind("robot", None, **(options or {}))
+    except TypeError as exc:
+        what = f"options {sorted(options)}" if options else "(role, rng)"
+        raise PartnerError(f"partner {spec!r} does not take {what}: its factory is {sig} ({exc})") from None
+
+
+def check_partner_spec(spec: str) -> None:
+    """Resolve ``spec`` (name or import path, with options) and check its factory's signature
+    (:func:`check_factory`) without building a partner: the up-front check of a command line."""
+    name, options = split_spec(spec)
+    check_factory(resolve_factory(name), spec, options)
+
+
+def split_spec(spec: str) -> tuple[str, dict[str, Any]]:
+    """``"name?key=value&key=value"`` -> (name, options); values are read as YAML scalars
+    (:func:`cocarry.userfiles.parse_yaml`), so ``n_candidates=32`` is an int, ``realtime=false``
+    a bool and ``budget=1e9`` a float. A value YAML cannot read, or one with a tag
+    (``!!python/...``), is a :class:`PartnerError` naming the option."""
+    from cocarry.userfiles import parse_yaml
+
+    if not isinstance(spec, str) or not spec.partition("?")[0]:
+        raise PartnerError(f"partner spec must be a name or module:factory, got {spec!r}")
     name, _, query = spec.partition("?")
     options: dict[str, Any] = {}
     for item in filter(None, query.split("&")):
         key, eq, value = item.partition("=")
         if not eq or not key.isidentifier():
             raise PartnerError(f"partner {spec!r}: option {item!r} must look like key=value")
-        options[key] = yaml.safe_load(value)
+        if key in options:
+            raise PartnerError(f"partner {spec!r}: option {key!r} is given twice")
+        options[key] = parse_yaml(value, f"partner {spec!r}: option {key!r}", PartnerError)
     return name, options
 
 
@@ -96,15 +143,24 @@ def make_partner(spec: str, role: str, rng: np.random.Generator) -> Partner:
         raise PartnerError(f"role must be one of {ROLES}, got {role!r}")
     name, options = split_spec(spec)
     factory = resolve_factory(name)
+    check_factory(factory, spec, options)
     try:
         partner = factory(role, rng, **options)
-    except TypeError as exc:
+    except TypeError as exc:  # a **settings factory passes options on to what rejects them
         if not options:
             raise
         raise PartnerError(f"partner {name!r} does not take options {sorted(options)}: {exc}") from exc
     if not isinstance(partner, Partner):
         raise PartnerError(f"partner {spec!r} for role {role!r} lacks reset(scenario) / act(obs)")
     return partner
+
+
+def close_partners(*partners: Any) -> None:
+    """Call ``close()`` on each partner that has one (the others need no clean-up)."""
+    for partner in partners:
+        close = getattr(partner, "close", None)
+        if callable(close):
+            close()
 
 
 def checked_action(partner: Any, action: Any, role: str) -> np.ndarray:

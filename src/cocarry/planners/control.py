@@ -275,6 +275,11 @@ class EndController:
         w = self.controller.wrench(pose, waypoint)
         return allocate(w, float(pose[2]), other, self.role, self.length, self.normalize)
 
+    def comply(self, obs: dict) -> np.ndarray:
+        """Push the way and as hard as the partner does (its sensed or estimated force): what a
+        planner does without a usable plan. Call it instead of :meth:`act` for that step."""
+        return self.estimator.update(obs).copy()
+
 
 class TeamController:
     """Drives both ends towards waypoints (co-planning): :func:`allocate_team` of the P-wrench."""

@@ -34,7 +34,7 @@ right before it builds the RRT, so every random number OMPL draws for that plan 
 seed. With a ``max_checks`` cap (and no time limit hit) the same seed gives the same path on any
 machine. A wall-clock limit stops the search after a machine- and load-dependent number of
 iterations, so time-limited plans can differ between runs: the partners' per-frame replans are
-such plans. The seed generator is process-global: do not plan from several threads at once.
+such plans. The seed generator is process-global, so searches take a process-wide lock.
 
 Partners
 --------
@@ -61,6 +61,7 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
 import time
 import weakref
 from dataclasses import dataclass
@@ -75,6 +76,7 @@ from cocarry.sim import geometry
 from cocarry.sim.scenario import Scenario
 
 from . import paths
+from .background import PlanningThread
 from .control import DEFAULT_KP, EndController, ForceSource, Normalize, Role, TeamController
 
 # OMPL prints three "Info:" lines per solve otherwise.
@@ -87,6 +89,7 @@ PLAN_HORIZON = 90  # steps of a recorded plan (3 s, the VRNN's prediction period
 # its 0.15 per rad left turning all but uncontrolled next to 0.15 per px of position error.
 TRACKING_KP = (DEFAULT_KP, DEFAULT_KP, DEFAULT_KP * paths.ROT_WEIGHT)
 _SEED_MODULUS = 2**31 - 1
+_SEARCH_LOCK = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -260,8 +263,14 @@ class RRTPlanner:
         """Search from pose ``start`` until a pose touches the goal or the budget runs out
         (``time_limit`` seconds for the whole call, ``max_checks`` validity checks; at least one
         must be given). A start that touches an obstacle or a wall gets no path ("Invalid
-        start"); one that touches the goal is its own one-pose path."""
+        start"); one that touches the goal is its own one-pose path. Searches of all planners in
+        a process run one at a time (OMPL's seed generator is process-wide)."""
         t0 = time.perf_counter()
+        with _SEARCH_LOCK:
+            return self._plan(start, seed, time_limit, max_checks, t0)
+
+    def _plan(self, start: Sequence[float], seed: int, time_limit: float | None, max_checks: int | None,
+              t0: float) -> Plan:
         if time_limit is None and max_checks is None:
             raise ValueError("RRTPlanner.plan needs a time_limit or max_checks")
         if time_limit is not None and not time_limit >= 0:
@@ -367,30 +376,66 @@ def rrt_plans(
 
 
 class _Tracking:
-    """A planner's path-following state: the current path, when to replan, the waypoint."""
+    """A planner's path-following state: the current path, when to replan, the waypoint.
+
+    With ``realtime`` the searches run on a :class:`~cocarry.planners.background.PlanningThread`
+    and :meth:`waypoint` only submits and collects them; without it :meth:`waypoint` searches
+    in the caller's thread every ``replan_every`` steps."""
 
     def __init__(self, scenario: Scenario, config: RRTConfig, budget: float, max_checks: int | None,
-                 replan_every: int, lookahead: float) -> None:
+                 replan_every: int, lookahead: float, realtime: bool = False) -> None:
         self.scenario = scenario
         self.planner = _cached_planner(scenario.to_json(), config)
         self.budget, self.max_checks = budget, max_checks
         self.replan_every, self.lookahead = replan_every, lookahead
         self.tracker: paths.PathTracker | None = None
         self.last_result: Plan | None = None
+        self.worker: PlanningThread[Plan] | None = (
+            PlanningThread(self._search, name="cocarry-rrt") if realtime else None)
+        self.path_frame = 0  # frame the tracked path was planned from
+        self._requested = self._adopted = 0  # frames of the newest request and of the newest result taken
+        self.searches: list[float] = []  # seconds of each finished background search
+        self.path_ages: list[int] = []  # frames since the tracked path's search, at each step
 
-    def replan(self, pose: np.ndarray, seed: int, budget: float, max_checks: int | None = None) -> None:
+    def _search(self, request: tuple[np.ndarray, int, float]) -> Plan:
+        pose, seed, budget = request
+        return self.planner.plan(pose, seed, time_limit=budget, max_checks=self.max_checks)
+
+    def _take(self, result: Plan, frame: int) -> None:
+        self.last_result = result
+        if result.exact:
+            self.tracker = paths.PathTracker(result.path, self.planner.config.rot_weight)
+            self.path_frame = frame
+
+    def replan(self, pose: np.ndarray, seed: int, budget: float, max_checks: int | None = None,
+               frame: int = 0) -> None:
+        """Search from ``pose`` now, in this thread; an exact path replaces the tracked one."""
         checks = self.max_checks if max_checks is None else max_checks
-        self.last_result = self.planner.plan(pose, seed, time_limit=budget, max_checks=checks)
-        if self.last_result.exact:
-            self.tracker = paths.PathTracker(self.last_result.path, self.planner.config.rot_weight)
+        self._take(self.planner.plan(pose, seed, time_limit=budget, max_checks=checks), frame)
 
-    def waypoint(self, obs: dict, rng: np.random.Generator) -> np.ndarray:
+    def waypoint(self, obs: dict, rng: np.random.Generator) -> np.ndarray | None:
+        """The waypoint for this step. Without a path: the goal centre at the current heading,
+        or, in real time, None (the partner then complies with the other end)."""
         pose = np.asarray(obs["table_pose"], dtype=np.float64)
         step = int(obs["step"])
-        if step > 0 and step % self.replan_every == 0:
-            self.replan(pose, _draw_seed(rng), self.budget)
+        if self.worker is None:
+            if step > 0 and step % self.replan_every == 0:
+                self.replan(pose, _draw_seed(rng), self.budget, frame=step)
+        else:
+            finished = self.worker.latest()
+            if finished is not None and finished.frame > self._adopted:
+                self._adopted = finished.frame
+                self.searches.append(finished.seconds)
+                self._take(finished.result, finished.frame)
+            if step - self._requested >= self.replan_every:
+                self.worker.submit(step, (pose.copy(), _draw_seed(rng), self.budget))
+                self._requested = step
         if self.tracker is None:
+            if self.worker is not None:
+                return None
             return np.array([self.scenario.goal[0], self.scenario.goal[1], pose[2]])
+        if self.worker is not None:
+            self.path_ages.append(step - self.path_frame)
         return self.tracker.waypoint(pose, self.lookahead)
 
     @property
@@ -420,6 +465,7 @@ class RRTPartner:
         replan_every: replan every this many steps.
         lookahead: px along the path to the waypoint.
         kp, normalize: controller gain(s) and force normalisation (:mod:`cocarry.planners.control`).
+        realtime: replan on a worker thread (``act`` never waits for a search; Dec-RRT only).
     """
 
     def __init__(
@@ -436,6 +482,7 @@ class RRTPartner:
         lookahead: float = 20.0,
         kp: float | tuple[float, float, float] = TRACKING_KP,
         normalize: Normalize = "unit",
+        realtime: bool = False,
     ) -> None:
         if role not in ("robot", "human"):
             raise ValueError(f"role must be 'robot' or 'human', got {role!r}")
@@ -450,10 +497,11 @@ class RRTPartner:
         self.initial_max_checks = initial_max_checks
         self.replan_every, self.lookahead = replan_every, lookahead
         self.kp, self.normalize = kp, normalize
+        self.realtime = bool(realtime)
 
     def _start_tracking(self, scenario: Scenario) -> _Tracking:
-        tracking = _Tracking(
-            scenario, self.config, self.budget, self.max_checks, self.replan_every, self.lookahead)
+        tracking = _Tracking(scenario, self.config, self.budget, self.max_checks, self.replan_every,
+                             self.lookahead, self.realtime)
         tracking.replan(scenario.table_init, _draw_seed(self.rng), self.initial_budget, self.initial_max_checks)
         return tracking
 
@@ -495,15 +543,49 @@ class DecRRT(RRTPartner):
         self.controller = EndController(role, self.kp, partner_force, self.normalize)
         self.wants_partner_force = self.controller.wants_partner_force
         self._tracking: _Tracking | None = None
+        self.fallback_frames = 0
 
     def reset(self, scenario: dict) -> None:
+        self.close()
         self._tracking = self._start_tracking(_as_scenario(scenario))
         self.controller.reset()
+        self.fallback_frames = 0
 
     def act(self, obs: dict) -> np.ndarray:
         if self._tracking is None:
             raise RuntimeError("DecRRT.act called before reset(scenario)")
-        return self.controller.act(obs, self._tracking.waypoint(obs, self.rng))
+        waypoint = self._tracking.waypoint(obs, self.rng)
+        if waypoint is None:  # real time, no path yet: follow the partner, never push against it
+            self.fallback_frames += 1
+            return self.controller.comply(obs)
+        return self.controller.act(obs, waypoint)
+
+    def close(self) -> None:
+        """Stop the search thread of the episode under way (real time)."""
+        if self._tracking is not None and self._tracking.worker is not None:
+            self._tracking.worker.close()
+
+    def planning_stats(self) -> dict[str, Any]:
+        """This episode's searches, JSON-ready (ms; searches per second of episode time)."""
+        t = self._tracking
+        if t is None:
+            return {}
+        frames = max(1, len(t.path_ages) + self.fallback_frames)
+        search = np.asarray(t.searches) * 1e3
+        ages = np.asarray(t.path_ages, dtype=np.float64) * t.scenario.dt * 1e3
+        pct = (lambda v, q: float(np.percentile(v, q)) if v.size else None)
+        return {
+            "mode": "realtime" if self.realtime else "offline",
+            "cycles": len(t.searches),
+            "plans_per_s": len(t.searches) / (frames * t.scenario.dt),
+            "cycle_ms_p50": pct(search, 50),
+            "cycle_ms_p99": pct(search, 99),
+            "fallback_frames": self.fallback_frames,
+            "frames": frames,
+            "plan_age_ms_p50": pct(ages, 50),
+            "plan_age_ms_p99": pct(ages, 99),
+            "plan_age_ms_max": float(ages.max()) if ages.size else None,
+        }
 
     def _tracking_now(self) -> _Tracking | None:
         return self._tracking
@@ -542,6 +624,8 @@ class CentralRRT(RRTPartner):
     wants_partner_force = False
 
     def __init__(self, role: Role, rng: np.random.Generator, **settings: Any) -> None:
+        if settings.get("realtime"):
+            raise ValueError("rrt-central plans in act (realtime is for Dec-RRT)")
         super().__init__(role, rng, **settings)
         self._state: _TeamState | None = None
 
@@ -567,8 +651,15 @@ class CentralRRT(RRTPartner):
 
 
 def rrt(role: str, rng: np.random.Generator, **settings: Any) -> DecRRT:
-    """Factory for the built-in partner ``rrt`` (Dec-RRT; ``settings`` as :class:`DecRRT`)."""
-    return DecRRT(role, rng, **settings)
+    """Factory for the built-in partner ``rrt`` (Dec-RRT searching on a worker thread;
+    ``settings`` as :class:`DecRRT`)."""
+    return DecRRT(role, rng, **{"realtime": True, **settings})
+
+
+def rrt_offline(role: str, rng: np.random.Generator, **settings: Any) -> DecRRT:
+    """Factory for ``rrt-offline``: Dec-RRT searching inside ``act`` (with ``max_checks`` caps,
+    reproducible)."""
+    return DecRRT(role, rng, **{"realtime": False, **settings})
 
 
 def rrt_central(role: str, rng: np.random.Generator, **settings: Any) -> CentralRRT:

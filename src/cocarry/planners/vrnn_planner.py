@@ -79,12 +79,21 @@ another scores clearly better. With the heading limit, on the 120 sampled unseen
 -0.17 s, SE 0.14); on the dataset's unseen scenarios (seeds 0-2) 44/45 and 16.21 s against 42/45
 and 16.08 s. At 0.03 per px: 41/45 and 16.02 s there.
 
-Real time. With ``realtime=True`` (the ``vrnn`` partner) ``act`` never starts a planning cycle
-that its measured cost says would end past ``budget_s`` (one 30 Hz frame by default) after
-``act`` was entered: it keeps tracking the previous plan and counts the cycle as skipped. With
-``realtime=False`` (``vrnn-offline``) it always plans, so the result depends only on the seed:
-the mode for reproducible evaluation sweeps. Either way a cycle that took longer than the budget
-is flagged ``late`` in :attr:`diagnostics`.
+Real time (``realtime=True``, the ``vrnn`` partner). Planning runs apart from control: ``act``
+observes the pose, hands the encoded history to a worker thread
+(:class:`~cocarry.planners.background.PlanningThread`) every ``plan_every`` frames and tracks the
+newest finished plan, aligned by its age (the frames since the history it was planned from), so
+``act`` returns in about a millisecond whatever the worker is doing. The costs of the first
+calls (kernel loading, compilation caches) are paid when the planner is made, by cycles on a
+warm-up scene (``warmup_ms`` in :meth:`VRNNPlanner.planning_stats`). When a cycle takes longer
+than ``plan_every`` frames the next ones plan with fewer candidates and then a shorter horizon
+(:data:`DEGRADE_LEVELS`; never shorter than ``lookahead_s + max_plan_age_s``), and climb back
+when cycles are quick again, so fresh plans keep coming under load. A plan is never tracked
+past its horizon or when older than ``max_plan_age_s``: while there is no usable plan (start-up,
+a stall) the robot end complies with its partner's force, pushing the way and as hard as the
+partner does (the ``follower`` partner's ``match``, from the sensed or estimated force), and
+never against it. With ``realtime=False`` (``vrnn-offline``) ``act`` runs each cycle itself and
+waits for it, so the result depends only on the seed: the mode for reproducible sweeps.
 
 The planner is a partner (:mod:`cocarry.partners.protocol`) in either slot: in the human slot it
 pushes the circle end. ``allocation="team"`` makes it allocate the wrench to both ends
@@ -95,21 +104,31 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+import weakref
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from cocarry.models.checkpoint import load_model
-from cocarry.models.motion import MotionModel
+from cocarry.models.motion import Context, MotionModel
+from cocarry.partners.protocol import observation
 from cocarry.sim import geometry
 from cocarry.sim.scenario import Scenario
 
-from .control import EndController, TeamController, wrap_to_pi
+from .background import PlanningThread
+from .control import EndController, TeamController
+from .scoring import plan_deviation, score_candidates
 from .rrt import TRACKING_KP
 
 FRAME = 1.0 / 30.0
+# Rungs of the degradation ladder: (share of n_candidates, share of the horizon between its
+# floor, lookahead_s + max_plan_age_s, and horizon_s). Cost is about candidates x steps.
+DEGRADE_LEVELS = ((1.0, 1.0), (0.75, 1.0), (0.5, 1.0), (0.5, 0.0), (0.25, 0.0))
+MIN_CANDIDATES = 4
 _MODELS: dict[str | None, MotionModel] = {}
+# model -> warm-up seconds: paid once per model and process
+_WARM: "weakref.WeakKeyDictionary[Any, float]" = weakref.WeakKeyDictionary()
 
 
 def shared_model(path: str | None = None) -> MotionModel:
@@ -135,20 +154,21 @@ class PlannerConfig:
     clearance_penalty: float = 1.0  # per step at contact (linear down to 0 at the margin)
     rotation_penalty: float = 0.0  # per rad the candidate turns the table (live steps)
     consistency: float = 0.1  # per px of mean distance from the plan being tracked (docstring)
-    budget_s: float = FRAME
-    realtime: bool = True
+    realtime: bool = True  # plan on a worker thread (module docstring); False: act waits for each cycle
+    max_plan_age_s: float = 1.0  # real time: an older plan is not tracked (the robot complies instead)
+    degrade: bool = True  # real time: fewer candidates / a shorter horizon when cycles run late
     allocation: str = "end"  # "end": own end only; "team": co-planning share
     partner_force: str = "estimate"
     normalize: str = "unit"  # force normalisation (cocarry.planners.control): "unit" or "saturate"
     kp: Any = TRACKING_KP
     heading_limit: float = 0.35  # rad: the waypoint's heading error is clipped to this (docstring)
-    model: str | None = None  # checkpoint file or run directory; None = shipped default
+    model: str | None = None  # checkpoint file, run directory or shipped name ("paper"); None = shipped default
 
     def __post_init__(self) -> None:
         if self.n_candidates < 1 or self.plan_every < 1:
             raise ValueError(f"n_candidates and plan_every must be >= 1, got {self.n_candidates}, {self.plan_every}")
-        if not (self.horizon_s > 0 and self.lookahead_s >= 0 and self.budget_s > 0 and self.temperature > 0):
-            raise ValueError("horizon_s, budget_s and temperature must be > 0 and lookahead_s >= 0")
+        if not (self.horizon_s > 0 and self.lookahead_s >= 0 and self.temperature > 0 and self.max_plan_age_s > 0):
+            raise ValueError("horizon_s, temperature and max_plan_age_s must be > 0 and lookahead_s >= 0")
         if not 0.0 <= self.noise_correlation <= 1.0:
             raise ValueError(f"noise_correlation must be in [0, 1], got {self.noise_correlation!r}")
         costs = {k: getattr(self, k) for k in ("clearance_margin", "clearance_penalty", "rotation_penalty",
@@ -159,64 +179,51 @@ class PlannerConfig:
             raise ValueError(f"allocation must be 'end' or 'team', got {self.allocation!r}")
 
 
-def score_candidates(
-    futures: np.ndarray, scenario: Scenario | geometry.PackedScenes, collision_penalty: float, goal_bonus: float,
-    clearance_margin: float = 0.0, clearance_penalty: float = 0.0, rotation_penalty: float = 0.0,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Scores (N,) of N futures (N, T, 3) and each future's outcome code at its end of
-    episode (NONE if it neither collides nor reaches the goal).
+@dataclass(frozen=True)
+class _Request:
+    """What one planning cycle needs, as a snapshot: the scene, the encoded history at
+    ``frame``, the plan then tracked (for the consistency cost) and the ladder rung to plan at."""
 
-    With ``clearance_margin`` > 0, every live step whose footprint comes closer than that many
-    px to an obstacle or wall costs up to ``clearance_penalty`` (linearly: the full amount at
-    contact, nothing at the margin). The partner never follows a plan exactly; a plan that
-    grazes an obstacle leaves no room for its deviations."""
-    n, t = futures.shape[:2]
-    flat = futures.reshape(n * t, -1)
-    # serial kernels: OpenMP threads left spinning by a parallel call would slow the next
-    # rollout's threads by a quarter (24.6 against 18.2 ms for 64 x 90 on 2 cores)
-    reward = geometry.shaped_reward(flat, scenario, parallel=False).reshape(n, t)
-    if clearance_margin > 0.0 and clearance_penalty > 0.0:
-        gap = geometry.clearance(flat, scenario, parallel=False).reshape(n, t)
-        reward -= clearance_penalty * np.clip(1.0 - gap / clearance_margin, 0.0, 1.0)
-    code = geometry.classify(flat, scenario, parallel=False).reshape(n, t)
-    ended = code != geometry.NONE
-    first = np.where(ended.any(axis=1), ended.argmax(axis=1), t)
-    steps = np.arange(t)
-    alive = steps[None, :] <= first[:, None]  # the step that ends the episode still counts
-    end_code = np.where(first < t, code[np.arange(n), np.minimum(first, t - 1)], geometry.NONE)
-    remaining = t - first
-    if rotation_penalty > 0.0:
-        turn = np.abs(wrap_to_pi(np.diff(futures[..., 2], axis=1, prepend=futures[:, :1, 2])))
-        reward -= rotation_penalty * turn
-    score = (reward * alive).sum(axis=1)
-    score += np.where(end_code == geometry.SUCCESS, goal_bonus * remaining, 0.0)
-    score -= np.where((end_code == geometry.OBSTACLE) | (end_code == geometry.WALL), collision_penalty * remaining, 0.0)
-    return score, end_code
+    scenario: Scenario
+    packed: geometry.PackedScenes
+    frame: int
+    context: Context
+    tracked: np.ndarray | None
+    tracked_frame: int
+    level: int
 
 
-def plan_deviation(futures: np.ndarray, plan: np.ndarray, elapsed: int) -> np.ndarray:
-    """Mean distance (px) of each future (N, T, 3) from the rest of ``plan`` (T, 3), the plan
-    made ``elapsed`` model steps ago, over the steps both cover (0 if none)."""
-    rest = plan[elapsed:, :2]
-    n = min(len(rest), futures.shape[1])
-    if n == 0:
-        return np.zeros(len(futures))
-    return np.hypot(*(futures[:, :n, :2] - rest[None, :n]).transpose(2, 0, 1)).mean(axis=1)
+@dataclass(frozen=True)
+class _Cycle:
+    """One cycle's outcome: every candidate, its score, the chosen one and the rung."""
+
+    candidates: np.ndarray
+    scores: np.ndarray
+    chosen: int
+    level: int
+
+    @property
+    def plan(self) -> np.ndarray:
+        return self.candidates[self.chosen]
 
 
 @dataclass
 class Diagnostics:
-    """What the last planning cycle did (for overlays, logs and benchmarks)."""
+    """What the planner has done this episode (for overlays, logs and benchmarks). Times in ms;
+    ``plan_age_frames`` holds the age of the tracked plan at each ``act`` (real time)."""
 
     cycles: int = 0
-    skipped: int = 0
-    late: int = 0
-    plan_ms: float = 0.0
+    late: int = 0  # cycles that took longer than plan_every frames
+    degraded: int = 0  # cycles planned below the top rung
+    fallback_frames: int = 0  # frames with no usable plan: the robot complied with its partner
+    plan_ms: float = 0.0  # the last cycle's wall time
+    level: int = 0  # rung of the last cycle
     candidates: np.ndarray | None = None
     scores: np.ndarray | None = None
     chosen: int = -1
     plan: np.ndarray | None = None
     history_ms: list[float] = field(default_factory=list)
+    plan_age_frames: list[int] = field(default_factory=list)
 
 
 class VRNNPlanner:
@@ -243,8 +250,18 @@ class VRNNPlanner:
         k = self.model.frame_skip
         self.horizon = max(1, round(c.horizon_s / (FRAME * k)))
         self.lookahead_frames = max(1, round(c.lookahead_s / FRAME))
+        self.max_age_frames = max(1, round(c.max_plan_age_s / FRAME))
+        floor = min(self.horizon, math.ceil((self.lookahead_frames + self.max_age_frames) / k))
+        self.levels = [(max(min(MIN_CANDIDATES, c.n_candidates), round(share_n * c.n_candidates)),
+                        max(floor, round(floor + share_h * (self.horizon - floor))))
+                       for share_n, share_h in (DEGRADE_LEVELS if c.degrade else DEGRADE_LEVELS[:1])]
         self.diagnostics = Diagnostics()
         self._scenario: Scenario | None = None
+        self._worker: PlanningThread[_Cycle] | None = None
+        self.warmup_ms = 0.0
+        if c.realtime:
+            self.warmup_ms = 1e3 * _warm_up(self)
+            self._worker = PlanningThread(self._run_cycle, name=f"cocarry-vrnn-{role}")
 
     # -- protocol -----------------------------------------------------------------------
 
@@ -254,69 +271,164 @@ class VRNNPlanner:
         self._state = self.model.incremental(self._scenario)
         self._plan: np.ndarray | None = None
         self._plan_frame = 0
-        self._cycle_cost = 0.0
+        self._requested = -self.config.plan_every  # frame of the last request to the worker
+        self._adopted = -1  # request frame of the last plan taken from the worker
+        self._level = 0
         self.diagnostics = Diagnostics()
+        if self._worker is not None:
+            self._worker.reset()
         if hasattr(self.controller, "reset"):
             self.controller.reset()
 
     def act(self, obs: dict) -> np.ndarray:
-        entered = time.perf_counter()
         if self._scenario is None:
             raise RuntimeError("VRNNPlanner.act called before reset(scenario)")
         frame = int(obs["step"])
-        pose = np.asarray(obs["table_pose"], dtype=np.float64)
-        self._state.observe(pose)
-        if self._plan is None or frame - self._plan_frame >= self.config.plan_every:
-            if self._plan is None or self._fits_budget(entered):
-                self._plan_cycle(frame)
-            else:
-                self.diagnostics.skipped += 1
-        action = self.controller.act(obs, self._waypoint(frame))
+        self._state.observe(np.asarray(obs["table_pose"], dtype=np.float64))
+        if not self.config.realtime:
+            if self._plan is None or frame - self._plan_frame >= self.config.plan_every:
+                start = time.perf_counter()
+                cycle = self._run_cycle(self._request(frame))
+                self._adopt(frame, cycle, time.perf_counter() - start)
+        elif self._worker is None:
+            raise RuntimeError("VRNNPlanner.act called after close()")
+        else:
+            finished = self._worker.latest()
+            if finished is not None and finished.frame > self._adopted:
+                self._adopt(finished.frame, finished.result, finished.seconds)
+            if frame - self._requested >= self.config.plan_every:
+                self._worker.submit(frame, self._request(frame))
+                self._requested = frame
+        waypoint = self._waypoint(frame)
+        if waypoint is None:
+            self.diagnostics.fallback_frames += 1
+            return self._comply(obs)
+        action = self.controller.act(obs, waypoint)
         if self.config.allocation == "team":  # co-planning: apply this end's share
             action = action[:2] if self.role == "robot" else action[2:]
         return action
 
-    def _fits_budget(self, entered: float) -> bool:
-        """Whether a cycle of the usual cost would still end within the budget."""
-        if not self.config.realtime:
-            return True
-        return self._cycle_cost < self.config.budget_s - (time.perf_counter() - entered)
+    @property
+    def realtime(self) -> bool:
+        """Whether it plans on its own thread (episodes then run on the real-time clock)."""
+        return self.config.realtime
+
+    def close(self) -> None:
+        """Stop the planning thread (real time); the planner cannot act afterwards."""
+        worker, self._worker = self._worker, None
+        if worker is not None:
+            worker.close()
 
     # -- planning -----------------------------------------------------------------------
 
-    def _plan_cycle(self, frame: int) -> None:
-        start = time.perf_counter()
+    def _request(self, frame: int) -> _Request:
+        return _Request(self._scenario, self._packed, frame, self._state.context, self._plan, self._plan_frame, self._level)
+
+    def _run_cycle(self, request: _Request) -> _Cycle:
+        """One planning cycle (on the worker thread in real time): sample, score, choose."""
         c = self.config
-        noise = self.model.noise(c.n_candidates, self.horizon, self.rng, correlation=c.noise_correlation)
+        n, horizon = self.levels[request.level]
+        noise = self.model.noise(n, horizon, self.rng, correlation=c.noise_correlation)
         noise *= np.float32(c.temperature)
-        futures = self._state.rollout(c.n_candidates, self.horizon, noise=noise)
-        scores, _ = score_candidates(futures, self._packed, c.collision_penalty, c.goal_bonus,
+        futures = self.model.rollout_from(request.context, request.scenario, n, horizon, noise=noise)
+        scores, _ = score_candidates(futures, request.packed, c.collision_penalty, c.goal_bonus,
                                      c.clearance_margin, c.clearance_penalty, c.rotation_penalty)
-        if c.consistency > 0.0 and self._plan is not None:
-            elapsed = (frame - self._plan_frame) // self.model.frame_skip
-            scores -= c.consistency * plan_deviation(futures, self._plan, elapsed)
-        best = int(np.argmax(scores))
-        self._plan, self._plan_frame = futures[best], frame
-        took = time.perf_counter() - start
-        self._cycle_cost = took if self.diagnostics.cycles == 0 else 0.8 * self._cycle_cost + 0.2 * took
+        if c.consistency > 0.0 and request.tracked is not None:
+            elapsed = (request.frame - request.tracked_frame) // self.model.frame_skip
+            scores -= c.consistency * plan_deviation(futures, request.tracked, elapsed)
+        return _Cycle(futures, scores, int(np.argmax(scores)), request.level)
+
+    def _adopt(self, frame: int, cycle: _Cycle, seconds: float) -> None:
+        """Track ``cycle``'s plan, planned from the history at ``frame``; move along the ladder."""
+        self._plan, self._plan_frame, self._adopted = cycle.plan, frame, frame
+        period = self.config.plan_every * FRAME
+        if self.config.realtime and len(self.levels) > 1:
+            cost = [n * h for n, h in self.levels]
+            if seconds > period and cycle.level + 1 < len(self.levels):
+                self._level = cycle.level + 1
+            elif cycle.level > 0 and seconds * cost[cycle.level - 1] / cost[cycle.level] < 0.6 * period:
+                self._level = cycle.level - 1
+            else:
+                self._level = cycle.level
         d = self.diagnostics
         d.cycles += 1
-        d.late += took > c.budget_s
-        d.plan_ms = took * 1e3
+        d.late += seconds > period
+        d.degraded += cycle.level > 0
+        d.plan_ms, d.level = seconds * 1e3, cycle.level
         d.history_ms.append(d.plan_ms)
-        d.candidates, d.scores, d.chosen, d.plan = futures, scores, best, self._plan
+        d.candidates, d.scores, d.chosen, d.plan = cycle.candidates, cycle.scores, cycle.chosen, cycle.plan
 
-    def _waypoint(self, frame: int) -> np.ndarray:
-        """The chosen future's pose ``lookahead`` frames after ``frame``."""
-        k = self.model.frame_skip
-        ahead = frame + self.lookahead_frames - self._plan_frame  # frames after the plan's start
-        j = min(max(math.ceil(ahead / k) - 1, 0), len(self._plan) - 1)
-        return self._plan[j]
+    def _waypoint(self, frame: int) -> np.ndarray | None:
+        """The tracked plan's pose ``lookahead`` frames after ``frame``, or None when there is
+        no plan, the waypoint lies past the plan's horizon, or (real time) the plan is older
+        than ``max_plan_age_s``."""
+        if self._plan is None:
+            return None
+        age = frame - self._plan_frame
+        if self.config.realtime:
+            self.diagnostics.plan_age_frames.append(age)
+            if age > self.max_age_frames:
+                return None
+        j = max(math.ceil((age + self.lookahead_frames) / self.model.frame_skip) - 1, 0)
+        return self._plan[j] if j < len(self._plan) else None
+
+    def _comply(self, obs: dict) -> np.ndarray:
+        """The fallback: push the way and as hard as the partner does (own end), or hold
+        still (co-planning, which has no partner to follow)."""
+        if isinstance(self.controller, EndController):
+            return self.controller.comply(obs)
+        return np.zeros(2)
 
     @property
     def last_plan(self) -> np.ndarray | None:
         """The plan being tracked (T, 3), recorded per step by the episode runner."""
         return self._plan
+
+    def planning_stats(self) -> dict[str, Any]:
+        """This episode's planning, JSON-ready (ms; plans per second of episode time)."""
+        d = self.diagnostics
+        frames = max(1, self._state.frames_seen) if self._scenario is not None else 1
+        ages = np.asarray(d.plan_age_frames, dtype=np.float64) * FRAME * 1e3
+        cycle = np.asarray(d.history_ms)
+        pct = (lambda v, q: float(np.percentile(v, q)) if v.size else None)
+        return {
+            "mode": "realtime" if self.config.realtime else "offline",
+            "warmup_ms": self.warmup_ms,
+            "cycles": d.cycles,
+            "plans_per_s": d.cycles / (frames * FRAME),
+            "cycle_ms_p50": pct(cycle, 50),
+            "cycle_ms_p99": pct(cycle, 99),
+            "late_cycles": d.late,
+            "degraded_cycles": d.degraded,
+            "fallback_frames": d.fallback_frames,
+            "frames": frames,
+            "plan_age_ms_p50": pct(ages, 50),
+            "plan_age_ms_p99": pct(ages, 99),
+            "plan_age_ms_max": float(ages.max()) if ages.size else None,
+        }
+
+
+def _warm_up(planner: VRNNPlanner) -> float:
+    """Run the planner's cycles once at every rung on a scene of its own (first calls of the
+    kernels, caches), once per model and process; returns the seconds it took (0 when done)."""
+    key = planner.model
+    if key in _WARM:
+        return 0.0
+    start = time.perf_counter()
+    scene = Scenario(table_init=np.array([300.0, 300.0, 0.0]), goal=np.array([900.0, 300.0]),
+                     obstacles=np.array([[600.0, 200.0]]), obstacle_sizes=np.array([[40.0, 40.0]]),
+                     name="warm-up")
+    probe = VRNNPlanner(planner.role, np.random.default_rng(0), replace(planner.config, realtime=False),
+                        planner.model)
+    probe.reset(scene.to_dict())
+    still = np.zeros(2)
+    for frame in range(3):
+        probe.act(observation(frame * FRAME, frame, np.array([300.0 + frame, 300.0, 0.0, 30.0, 0.0, 0.0]),
+                              still, still))
+    for level in range(1, len(probe.levels)):
+        probe._run_cycle(replace(probe._request(2), level=level))
+    _WARM[key] = time.perf_counter() - start
+    return _WARM[key]
 
 
 def _factory(realtime: bool):
@@ -327,6 +439,6 @@ def _factory(realtime: bool):
 
 
 vrnn = _factory(realtime=True)
-vrnn.__doc__ = "Factory for the built-in partner ``vrnn`` (real-time guard on)."
+vrnn.__doc__ = "Factory for the built-in partner ``vrnn`` (plans on a worker thread, real time)."
 vrnn_offline = _factory(realtime=False)
-vrnn_offline.__doc__ = "Factory for ``vrnn-offline``: plans every cycle whatever it costs (reproducible)."
+vrnn_offline.__doc__ = "Factory for ``vrnn-offline``: ``act`` waits for every cycle (reproducible)."

@@ -12,7 +12,9 @@ of the 191 x 59 drawing leaves the window (the reference's rule), else ``NONE``.
 
 The kernels are compiled with numba. Each is compiled twice from one source: serially, for
 the single environment where thread start-up would dominate, and with threads for large
-batches.
+batches. All release the GIL (``nogil``), so that a planner may run them in a background
+thread while the main thread keeps working; the per-pose functions (``classify_one``,
+``reward_one``, ``clearance_one``, ...) can be called from other numba kernels.
 """
 
 from __future__ import annotations
@@ -108,7 +110,7 @@ def as_packed(scene: Scenario | PackedScenes) -> PackedScenes:
 # ----------------------------------------------------------------------------- primitives
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, nogil=True, inline="always")
 def _point_segment_d2(px, py, ax, ay, bx, by):
     ex, ey = bx - ax, by - ay
     l2 = ex * ex + ey * ey
@@ -117,7 +119,7 @@ def _point_segment_d2(px, py, ax, ay, bx, by):
     return dx * dx + dy * dy
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _separated_by_edges_of(p, n, q, m):
     """True if an edge normal of convex polygon p (n >= 2 vertices) separates p from q."""
     if n < 2:
@@ -138,7 +140,7 @@ def _separated_by_edges_of(p, n, q, m):
     return False
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _convex_distance(p, n, q, m):
     """Distance between convex polygons p (n vertices) and q (m); a single vertex is a point.
     Zero when they overlap."""
@@ -161,7 +163,7 @@ def _convex_distance(p, n, q, m):
     return math.sqrt(best)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _place_parts(x, y, th, out):
     """Write the three parts' world vertices for pose (x, y, th) into out (3, 4, 2)."""
     c, s = math.cos(th), math.sin(th)
@@ -172,14 +174,14 @@ def _place_parts(x, y, th, out):
             out[j, a, 1] = y - u * s + v * c
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, nogil=True, inline="always")
 def _rect_gap2(x, y, cx, cy, w, h):
     dx = max(abs(x - cx) - 0.5 * w, 0.0)
     dy = max(abs(y - cy) - 0.5 * h, 0.0)
     return dx * dx + dy * dy
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, nogil=True, inline="always")
 def _wall_margin(x, y, th, wx, wy):
     """Signed distance by which the rotated drawing box stays inside the window (< 0: out)."""
     c, s = abs(math.cos(th)), abs(math.sin(th))
@@ -187,7 +189,7 @@ def _wall_margin(x, y, th, wx, wy):
     return min(x - hx, wx - x - hx, y - hy, wy - y - hy)
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, nogil=True, inline="always")
 def _part_may_reach(j, x, y, c, s, px, py, extra):
     """False when part j's bounding circle is farther than ``extra`` from point (px, py)."""
     u, v = _PART_CIRCLE[j, 0], _PART_CIRCLE[j, 1]
@@ -196,7 +198,7 @@ def _part_may_reach(j, x, y, c, s, px, py, extra):
     return dx * dx + dy * dy <= reach * reach
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def classify_one(x, y, th, goal, goal_polys, rects, polys, n_obs, wx, wy, parts):
     """Outcome code of one pose in one scene (``parts`` is (3, 4, 2) scratch)."""
     c, s = math.cos(th), math.sin(th)
@@ -231,7 +233,7 @@ def classify_one(x, y, th, goal, goal_polys, rects, polys, n_obs, wx, wy, parts)
     return NONE
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def obstacle_distance_one(x, y, th, rects, polys, n_obs, parts):
     """Distance from the footprint to the nearest obstacle (0 when touching, inf if none)."""
     best = np.inf
@@ -249,7 +251,14 @@ def obstacle_distance_one(x, y, th, rects, polys, n_obs, parts):
     return best
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
+def clearance_one(x, y, th, rects, polys, n_obs, wx, wy, parts):
+    """``clearance`` of one pose: distance (>= 0) to the nearest obstacle or wall."""
+    d = obstacle_distance_one(x, y, th, rects, polys, n_obs, parts)
+    return max(min(d, _wall_margin(x, y, th, wx, wy)), 0.0)
+
+
+@nb.njit(cache=True, nogil=True)
 def reward_one(x, y, goal, rects, n_obs, wx, wy):
     """The reference's shaped reward at a table centre (x, y)."""
     dgx, dgy = x - goal[0], y - goal[1]
@@ -262,7 +271,7 @@ def reward_one(x, y, goal, rects, n_obs, wx, wy):
     return r
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, nogil=True, inline="always")
 def nearest_obstacle_one(x, y, rects, n_obs):
     """Index of the obstacle whose centre is nearest to (x, y), -1 if there is none."""
     best, arg = np.inf, -1
@@ -307,13 +316,28 @@ def _reward_rows(points, scene_of, goals, rects, n_obs, window, out):
         out[i] = reward_one(points[i, 0], points[i, 1], goals[s], rects[s], n_obs[s], window[0], window[1])
 
 
+def _reward_outcome_rows(poses, scene_of, goals, goal_polys, rects, polys, n_obs, window, reward, code):
+    n = poses.shape[0]
+    chunks = min(n, 256)
+    for c in nb.prange(chunks):
+        parts = np.empty((3, 4, 2))
+        for i in range(c * n // chunks, (c + 1) * n // chunks):
+            s = scene_of[i]
+            x, y = poses[i, 0], poses[i, 1]
+            reward[i] = reward_one(x, y, goals[s], rects[s], n_obs[s], window[0], window[1])
+            code[i] = classify_one(
+                x, y, poses[i, 2], goals[s], goal_polys[s],
+                rects[s], polys[s], n_obs[s], window[0], window[1], parts,
+            )
+
+
 def compile_twice(fn):
     """One kernel source compiled serially and with threads; returns a size-based dispatcher."""
-    serial = nb.njit(cache=True)(fn)
+    serial = nb.njit(cache=True, nogil=True)(fn)
     # A renamed copy, so that numba's on-disk cache keeps the two builds apart.
     twin = types.FunctionType(fn.__code__, fn.__globals__, fn.__name__ + "_threaded")
     twin.__qualname__ = fn.__qualname__ + "_threaded"
-    threaded = nb.njit(cache=True, parallel=True)(twin)
+    threaded = nb.njit(cache=True, nogil=True, parallel=True)(twin)
 
     def run(*args, parallel=None):
         if parallel is None:
@@ -327,6 +351,7 @@ def compile_twice(fn):
 _classify_kernel = compile_twice(_classify_rows)
 _clearance_kernel = compile_twice(_clearance_rows)
 _reward_kernel = compile_twice(_reward_rows)
+_reward_outcome_kernel = compile_twice(_reward_outcome_rows)
 
 
 # ----------------------------------------------------------------------------- public API
@@ -393,3 +418,17 @@ def shaped_reward(
     out = np.empty(p.shape[0])
     _reward_kernel(p, idx, sc.goals, sc.obstacle_rects, sc.n_obstacles, sc.window, out, parallel=parallel)
     return out
+
+
+def reward_and_classify(
+    poses: np.ndarray, scene: Scenario | PackedScenes, scene_index: np.ndarray | None = None,
+    parallel: bool | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``shaped_reward`` (float64) and ``classify`` (int8) of pose rows [x, y, theta] in one
+    pass over the poses; equal to the two calls."""
+    p, sc, idx = _prepare(poses, scene, scene_index, 3)
+    reward = np.empty(p.shape[0])
+    code = np.empty(p.shape[0], dtype=np.int8)
+    _reward_outcome_kernel(p, idx, sc.goals, sc.goal_polys, sc.obstacle_rects, sc.obstacle_polys, sc.n_obstacles,
+                           sc.window, reward, code, parallel=parallel)
+    return reward, code

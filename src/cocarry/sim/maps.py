@@ -12,7 +12,9 @@ The reference's files load unchanged::
     GOAL: [[0.8, 0.3], [0.8, 0.5]]               # one [x_frac, y_frac] or a list of them
 
 Optional keys: ``NAME`` (default: the file's stem), ``WINDOW``, ``DT`` (s, default 1/30) and
-``OBSTACLE_MODE``. The follow-up ("Diffusion Co-Policy") form replaces TABLE by
+``OBSTACLE_MODE``. Numbers may be written as people write them (``DT: 5e-2`` is a number, not
+the YAML 1.1 string; :mod:`cocarry.userfiles`), and a map file is UTF-8 text of at most 1 MB.
+The follow-up ("Diffusion Co-Policy") form replaces TABLE by
 ``START: [x_frac, y_frac]`` (or a list of them) and ``START_ORIENTATION: angle``.
 
 Units of angles. TABLE's theta is radians, taken as written and only wrapped to [0, 2 pi)
@@ -70,8 +72,8 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-import yaml
 
+from ..userfiles import parse_yaml, read_text_file
 from .scenario import DEFAULT_DT, DEFAULT_OBSTACLE_SIZE, WINDOW, Scenario
 
 TWO_PI = 2.0 * math.pi
@@ -439,23 +441,13 @@ def _is_nested(value: Any, depth: int) -> bool:
     return True
 
 
-def _read_yaml(text: str, source: str) -> Any:
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-        problem = getattr(exc, "problem", None) or str(exc)
-        raise MapError(f"{source}: invalid YAML{at}: {problem}") from exc
-
-
 def parse_map_set(text: str, *, source: str = "<string>", name: str | None = None,
                   poses: Sequence[int] | None = None, validate: bool = True) -> MapSet:
     """Build a MapSet from YAML text. ``name`` overrides NAME (default: the source's stem);
     ``poses`` keeps only those initial-pose indices; ``validate`` checks every configuration
     with the collision kernels (:meth:`MapSet.validate`)."""
     parser = _Parser(source)
-    map_set = parser.parse(_read_yaml(text, source), Path(source).stem or "map")
+    map_set = parser.parse(parse_yaml(text, source, MapError), Path(source).stem or "map")
     if poses is not None:
         if not poses or any(not 0 <= i < len(map_set.initial_poses) for i in poses):
             raise MapError(f"{source}: pose indices {list(poses)} do not select from the "
@@ -470,13 +462,10 @@ def parse_map_set(text: str, *, source: str = "<string>", name: str | None = Non
 
 def load_map_set(path: str | Path, *, name: str | None = None,
                  poses: Sequence[int] | None = None, validate: bool = True) -> MapSet:
-    """Read a map file (see the module docstring for the format); errors name ``path``."""
-    source = str(path)
-    try:
-        text = Path(path).read_text(encoding="utf-8")
-    except OSError as exc:
-        raise MapError(f"{source}: cannot read map file: {exc.strerror or exc}") from exc
-    return parse_map_set(text, source=source, name=name, poses=poses, validate=validate)
+    """Read a map file (see the module docstring for the format); errors name ``path``. The
+    file must be UTF-8 text of at most :data:`cocarry.userfiles.MAX_FILE_BYTES`."""
+    text = read_text_file(path, "map file (YAML)", MapError)
+    return parse_map_set(text, source=str(path), name=name, poses=poses, validate=validate)
 
 
 @functools.lru_cache(maxsize=None)
@@ -497,7 +486,7 @@ def get_map_set(name_or_path: str | Path, *, validate: bool = True) -> MapSet:
     if key in _BUILTIN:
         return builtin_map_set(key, validate)
     path = Path(key)
-    if path.is_file():
+    if path.exists():  # a directory or an unreadable file gets load_map_set's own message
         return load_map_set(path, validate=validate)
     raise MapError(f"unknown map set {key!r}: not a built-in name and no such file; built-in "
                    f"sets are: {', '.join(MAP_SET_NAMES)}")

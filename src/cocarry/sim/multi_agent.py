@@ -31,13 +31,14 @@ it. Build this env through :mod:`cocarry.table_carry_v0` (``parallel_env()``, ``
 
 from __future__ import annotations
 
-from typing import Any
+import warnings
+from typing import Any, Mapping
 
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from .table_carry import TableCarryEnv
+from .table_carry import RESET_OPTIONS, TableCarryEnv
 
 AGENTS = ("robot", "human")  # the reference's joint-action order
 AGENT_ACTION_DIM = 2
@@ -84,7 +85,13 @@ class TableCarryParallelEnv(ParallelEnv):
     def reset(
         self, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
-        """Start an episode (``TableCarryEnv.reset``: seed and scenario options included)."""
+        """Start an episode (``TableCarryEnv.reset``: seed and scenario options included).
+        PettingZoo's API test resets with made-up options, so keys ``TableCarryEnv`` does not
+        know are dropped here with a warning naming them (``TableCarryEnv`` itself refuses them)."""
+        if isinstance(options, Mapping) and set(options) - set(RESET_OPTIONS):
+            unknown = sorted(map(str, set(options) - set(RESET_OPTIONS)))
+            warnings.warn(f"reset options {unknown} are not used; known: {list(RESET_OPTIONS)}", stacklevel=2)
+            options = {k: v for k, v in options.items() if k in RESET_OPTIONS}
         obs, info = self.env.reset(seed=seed, options=options)
         self.agents = list(self.possible_agents)
         return self._split(obs, info)

@@ -6,7 +6,8 @@ obstacles. This env takes both agents' forces as one joint action; the PettingZo
 
 Action space: ``Box(-1, 1, (4,), float32)``, the reference order
 ``[robot_fx, robot_fy, human_fx, human_fy]`` in world (screen) axes, +fy pushes down the screen.
-Values outside [-1, 1] are clipped; NaN, inf or a wrong shape raise ``ValueError``.
+Values outside [-1, 1] are clipped; NaN, inf, a wrong shape or values that are not real
+numbers (complex, strings) raise ``ValueError``.
 
 Observation space: ``Box((9,), float64)``, the reference vector
 ``[x, y, cos th, sin th, goal_x, goal_y, nearest_obstacle_x, nearest_obstacle_y, th]``:
@@ -23,7 +24,10 @@ that, an obstacle or the window's edge (collision); ``truncated`` after ``max_st
 about 33 s at 30 Hz).
 
 Reset: ``reset(seed=..., options={"scenario": Scenario | dict, "map_set": name_or_path})``.
-Without a scenario one is sampled from the map set with the env's ``np_random``.
+Without a scenario one is sampled from the map set with the env's ``np_random``. Options that
+are not a dict, unknown keys, a scenario that is neither a Scenario nor a valid scenario dict, or
+a map set that cannot be loaded raise ``ValueError``, and a reset that raises leaves the env as
+it was (the previous scenario, map set and random generator state).
 
 Info (reset and step): ``table_pose`` [x, y, th], ``table_velocity`` [vx, vy, omega],
 ``success`` (bool), ``collision`` (None, "obstacle" or "wall"), ``interaction_force`` (the
@@ -34,7 +38,8 @@ clipped and scaled force vectors), ``step`` and ``scenario`` (the scenario's nam
 from __future__ import annotations
 
 import math
-from typing import Any
+import os
+from typing import Any, Mapping
 
 import gymnasium as gym
 import numpy as np
@@ -56,8 +61,20 @@ def observation_space(window: np.ndarray) -> gym.spaces.Box:
     return gym.spaces.Box(low, high, dtype=np.float64)
 
 
-def coerce_scenario(value: Scenario | dict) -> Scenario:
-    return value if isinstance(value, Scenario) else Scenario.from_dict(value)
+RESET_OPTIONS = ("scenario", "map_set")
+
+
+def coerce_scenario(value: Scenario | Mapping[str, Any]) -> Scenario:
+    """``value`` as a Scenario: a Scenario, or a mapping in the form of :meth:`Scenario.to_dict`;
+    anything else, or a mapping with a missing or malformed field, is a ``ValueError``."""
+    if isinstance(value, Scenario):
+        return value
+    if not isinstance(value, Mapping):
+        raise ValueError(f"scenario must be a Scenario or a dict like Scenario.to_dict(), got {type(value).__name__}")
+    try:
+        return Scenario.from_dict(value)
+    except TypeError as exc:  # e.g. dt=None, obstacles={}: a field of the wrong kind
+        raise ValueError(f"scenario has a field of the wrong type: {exc}") from None
 
 
 class TableCarryEnv(gym.Env):
@@ -103,26 +120,58 @@ class TableCarryEnv(gym.Env):
 
     # -- scenario handling ---------------------------------------------------------------
 
-    def _pick_scenario(self, options: dict | None) -> Scenario:
-        options = options or {}
+    @staticmethod
+    def _check_options(options: Any) -> Mapping[str, Any]:
+        """``reset``'s options as a mapping with only known keys of the right types."""
+        if options is None:
+            return {}
+        if not isinstance(options, Mapping):
+            raise ValueError(f"reset options must be a dict with keys {list(RESET_OPTIONS)}, "
+                             f"got {type(options).__name__}")
+        unknown = [k for k in options if k not in RESET_OPTIONS]
+        if unknown:
+            raise ValueError(f"unknown reset option(s) {unknown}; known: {list(RESET_OPTIONS)}")
+        map_set = options.get("map_set")
+        if map_set is not None and not isinstance(map_set, (str, os.PathLike)):
+            raise ValueError(f"reset option 'map_set' must be a map set name or a map file path, "
+                             f"got {type(map_set).__name__}")
+        return options
+
+    def _pick_scenario(self, options: Mapping[str, Any]) -> tuple[Scenario, str, Any]:
+        """The next scenario, and the map set name and loaded set to keep afterwards; changes
+        nothing (but ``np_random``), so a failing option leaves the env as it was."""
+        name, loaded = self.map_set_name, self._map_set
         if options.get("scenario") is not None:
-            return coerce_scenario(options["scenario"])
-        if options.get("map_set") is not None and options["map_set"] != self.map_set_name:
-            self.map_set_name, self._map_set = options["map_set"], None
+            return coerce_scenario(options["scenario"]), name, loaded
+        if options.get("map_set") is not None and str(options["map_set"]) != str(name):
+            name, loaded = options["map_set"], None
         elif self._fixed is not None:
-            return self._fixed
-        if self._map_set is None:
-            self._map_set = get_map_set(self.map_set_name)
-        return self._map_set.sample(self.np_random)
+            return self._fixed, name, loaded
+        if loaded is None:
+            loaded = get_map_set(name)
+        return loaded.sample(self.np_random), name, loaded
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        scenario = self._pick_scenario(options)
+        """Start an episode (see the module docstring). Bad options raise ``ValueError`` and
+        leave the env exactly as it was, random generator included."""
+        options = self._check_options(options)
+        rng_before = self._np_random, self._np_random_seed
+        rng_state = None if self._np_random is None else self._np_random.bit_generator.state
+        try:
+            super().reset(seed=seed)
+            scenario, map_set_name, map_set = self._pick_scenario(options)
+            sim = self._sim
+            if sim is None or self.scenario is not scenario:
+                validate_scenario(scenario)
+                sim = BatchSim(geometry.as_packed(scenario), 1, self.params, self.interaction_penalty)
+        except BaseException:
+            self._np_random, self._np_random_seed = rng_before
+            if rng_state is not None:
+                self._np_random.bit_generator.state = rng_state
+            raise
+        self.map_set_name, self._map_set, self._sim = map_set_name, map_set, sim
         if not np.array_equal(scenario.window, self.observation_space.high[[0, 1]]):
             self.observation_space = observation_space(scenario.window)
-        if self._sim is None or self.scenario is not scenario:
-            validate_scenario(scenario)
-            self._sim = BatchSim(geometry.as_packed(scenario), 1, self.params, self.interaction_penalty)
         self.scenario = scenario
         self.state = np.zeros((1, 6))
         self.state[0, :3] = scenario.table_init
@@ -140,7 +189,11 @@ class TableCarryEnv(gym.Env):
     def step(self, action):
         if self._sim is None:
             raise RuntimeError("call reset() before step()")
-        a = np.asarray(action, dtype=np.float64)
+        raw = np.asarray(action)
+        if raw.dtype.kind not in "biuf":  # complex, strings, objects: no silent conversion
+            raise ValueError(f"action must be 4 real numbers [robot_fx, robot_fy, human_fx, human_fy], "
+                             f"got an array of {raw.dtype}")
+        a = raw.astype(np.float64)
         if a.shape != (4,):
             raise ValueError(f"action must have shape (4,) = [robot_fx, robot_fy, human_fx, human_fy], got {a.shape}")
         r = self._sim.advance(self.state, a[None, :], _ONE_SCENE)

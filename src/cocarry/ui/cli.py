@@ -2,6 +2,10 @@
 function that adds its parser; this file only assembles them and maps errors to exit codes.
 
 Exit codes: 0 success, 1 the job ran but failed its goal, 2 bad usage or input, 130 interrupted.
+Bad input is any ValueError (MapError, PartnerError, StudyError ...) or OSError a command
+raises: it is printed as one line naming the file, option or value, never as a traceback.
+Counts and output paths are checked by the parser itself (:mod:`cocarry.ui.args`), which
+exits with 2 (``SystemExit``) and names the option.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ COMMAND_MODULES = (
     "cocarry.ui.data_command",
     "cocarry.ui.study_command",
     "cocarry.ui.train_command",
+    "cocarry.ui.model_command",
     "cocarry.ui.eval_command",
 )
 
@@ -54,9 +59,20 @@ def _run(argv: Sequence[str] | None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, FileExistsError) as exc:
-        print(f"cocarry {args.command}: error: {exc}", file=sys.stderr)
+    except (ValueError, OSError) as exc:  # bad input (PartnerError, MapError ... are ValueErrors)
+        print(f"cocarry {args.command}: error: {error_message(exc)}", file=sys.stderr)
         return 2
+
+
+def error_message(exc: BaseException) -> str:
+    """One line for the user: an OSError as ``PATH: reason`` (``/out/x.json: Permission
+    denied``), anything else its message, newlines folded."""
+    if isinstance(exc, OSError) and exc.strerror:
+        paths = [str(p) for p in (exc.filename, exc.filename2) if p is not None]
+        text = f"{' -> '.join(paths)}: {exc.strerror}" if paths else exc.strerror
+    else:
+        text = str(exc) or type(exc).__name__
+    return " ".join(text.split())
 
 
 if __name__ == "__main__":

@@ -34,6 +34,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any, Callable
 
+from .args import non_negative_int, output_dir, output_file, positive_float, positive_int
+
 _ACTIONS: list[Callable[[argparse._SubParsersAction], Callable[[argparse.Namespace], int]]] = []
 
 
@@ -71,9 +73,9 @@ def _build(sub: argparse._SubParsersAction) -> Callable[[argparse.Namespace], in
         "simulated pairs on the 63 training configurations, 15 holdout and 15 unseen-map ones by "
         "new pairs. Rerunning into the same directory resumes; another seed is refused.",
     )
-    p.add_argument("--out", required=True, help="dataset directory (created; resumed if it holds this build)")
-    p.add_argument("--seed", type=int, required=True, help="seed of the population, the plan and every episode")
-    p.add_argument("--workers", type=int, default=2, help="worker processes (results do not depend on it; default 2)")
+    p.add_argument("--out", type=output_dir, required=True, help="dataset directory (created; resumed if it holds this build)")
+    p.add_argument("--seed", type=non_negative_int, required=True, help="seed of the population, the plan and every episode")
+    p.add_argument("--workers", type=positive_int, default=2, help="worker processes (results do not depend on it; default 2)")
     p.add_argument("--quick", action="store_true", help="small version: 40 train/val, 5 + 5 test")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the manifest's summary as JSON")
@@ -84,7 +86,7 @@ def _run_build(args: argparse.Namespace) -> int:
     from cocarry.data.build import build_dataset
 
     manifest = build_dataset(args.out, args.seed, workers=args.workers, progress=not args.no_progress, quick=args.quick)
-    summary = {"out": args.out, "seed": manifest["seed"], "counts": manifest["counts"], "dyads": manifest["dyads"]["overall"]}
+    summary = {"out": str(args.out), "seed": manifest["seed"], "counts": manifest["counts"], "dyads": manifest["dyads"]["overall"]}
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -154,7 +156,7 @@ def _info(sub: argparse._SubParsersAction) -> Callable[[argparse.Namespace], int
     p.add_argument("dir", type=Path, help="dataset directory (with train/, val/, ... splits)")
     p.add_argument("--json", action="store_true", help="print the full summary as JSON")
     p.add_argument("--skip-bad", action="store_true", help="list corrupt episode files and summarise the rest")
-    p.add_argument("--plot", type=Path, metavar="PNG",
+    p.add_argument("--plot", type=output_file, metavar="PNG",
                    help="also write a PNG of the distributions per split (completion time, speed, "
                    "|interaction force|, idle shares)")
     return _run_info
@@ -210,7 +212,9 @@ def _print_info(info: dict[str, Any]) -> None:
 
     console = Console(highlight=False, soft_wrap=True)  # long paths stay whole (copyable)
     manifest = info["manifest"]
-    if manifest is None:
+    if info.get("manifest_error"):
+        console.print(f"dataset {info['root']}: unreadable manifest: {info['manifest_error']}", markup=False)
+    elif manifest is None:
         console.print(f"dataset {info['root']} (no manifest)")
     else:
         console.print(f"dataset {info['root']}: seed {manifest.get('seed')}, cocarry "
@@ -309,12 +313,12 @@ def _replay(sub: argparse._SubParsersAction) -> Callable[[argparse.Namespace], i
     )
     p.add_argument("file", type=Path, help="episode file (.npz)")
     mode = p.add_mutually_exclusive_group()
-    mode.add_argument("--gif", type=Path, metavar="OUT.gif", help="write a GIF instead of opening a window")
+    mode.add_argument("--gif", type=output_file, metavar="OUT.gif", help="write a GIF instead of opening a window")
     mode.add_argument("--window", action="store_true",
                       help="open the window even where no display is detected (e.g. a custom SDL driver)")
-    p.add_argument("--scale", type=float, help="screen pixels per world pixel (default 1 in a window, 0.5 in a GIF)")
-    p.add_argument("--every", type=int, help="show every K-th step (default 1 in a window, 2 in a GIF)")
-    p.add_argument("--fps", type=float, help="frames per second (default real time: 1 / (dt * every))")
+    p.add_argument("--scale", type=positive_float, help="screen pixels per world pixel (default 1 in a window, 0.5 in a GIF)")
+    p.add_argument("--every", type=positive_int, help="show every K-th step (default 1 in a window, 2 in a GIF)")
+    p.add_argument("--fps", type=positive_float, help="frames per second (default real time: 1 / (dt * every))")
     p.add_argument("--hold", action="store_true", help="window: keep the last frame up until Esc or close")
     p.add_argument("--json", action="store_true", help="print what was shown or written as JSON")
     return _run_replay
@@ -430,7 +434,7 @@ def _import_reference(sub: argparse._SubParsersAction) -> Callable[[argparse.Nam
         "file stops the import with nothing written, unless --skip-bad is given.",
     )
     p.add_argument("files", nargs="+", type=Path, metavar="FILE", help="reference .npz / .pkl files")
-    p.add_argument("--out", type=Path, required=True, help="dataset directory (created; existing episodes are kept)")
+    p.add_argument("--out", type=output_dir, required=True, help="dataset directory (created; existing episodes are kept)")
     p.add_argument("--split", default="train", help="split to import into (default train)")
     p.add_argument("--trust-pickle", action="store_true", help="allow .pkl files (only from a source you trust)")
     p.add_argument("--skip-bad", action="store_true", help="skip (and list) files that cannot be imported")
@@ -486,7 +490,7 @@ def _export_minari(sub: argparse._SubParsersAction) -> Callable[[argparse.Namesp
     p.add_argument("dir", type=Path, help="dataset directory")
     p.add_argument("--split", required=True, help="split to export (train, val, test_holdout, unseen_map)")
     p.add_argument("--id", required=True, dest="dataset_id", metavar="DATASET_ID", help="e.g. cocarry/train-v0")
-    p.add_argument("--root", required=True, type=Path, metavar="MINARI_ROOT", help="local Minari datasets directory")
+    p.add_argument("--root", required=True, type=output_dir, metavar="MINARI_ROOT", help="local Minari datasets directory")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     return _run_export_minari
 
@@ -520,7 +524,7 @@ def _load_minari(sub: argparse._SubParsersAction) -> Callable[[argparse.Namespac
     )
     p.add_argument("--id", required=True, dest="dataset_id", metavar="DATASET_ID", help="e.g. cocarry/train-v0")
     p.add_argument("--root", required=True, type=Path, metavar="MINARI_ROOT", help="local Minari datasets directory")
-    p.add_argument("--out", required=True, type=Path, help="dataset directory (created; existing episodes are kept)")
+    p.add_argument("--out", required=True, type=output_dir, help="dataset directory (created; existing episodes are kept)")
     p.add_argument("--split", default="train", help="split to write into (default train)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     return _run_load_minari

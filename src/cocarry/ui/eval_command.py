@@ -16,22 +16,46 @@ import argparse
 import json
 from pathlib import Path
 
+from .args import check_output_file, non_negative_int, output_file, positive_int
 from .eval_hil_command import add_hil
+
+
+PLANS_SPLITS = ("test_holdout", "unseen_map")
+
+
+def _plans_split(value: str) -> str:
+    """``--split`` of ``eval plans``: ``test_holdout`` or ``unseen_map``, or the same split in
+    the ``data:SPLIT`` form of ``eval hil --maps`` (``data:holdout``, ``data:unseen_map``, ...).
+    A bare ``holdout``/``unseen`` is refused, as in ``--maps``, where it would name a map set."""
+    from cocarry.eval.scenarios import dataset_split
+
+    try:
+        split = value if value in PLANS_SPLITS else dataset_split(value)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    if split not in PLANS_SPLITS:
+        raise argparse.ArgumentTypeError(
+            f"{value!r}: plans are scored on a held-out dataset split: test_holdout or unseen_map "
+            f"(or data:holdout, data:unseen)")
+    return split
 
 
 def _register_plans(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("plans", help="sampled plans vs held-out demonstrations (Table I)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, required=True, help="dataset directory")
-    p.add_argument("--split", choices=("test_holdout", "unseen_map"), required=True)
-    p.add_argument("--model", help="run directory or checkpoint (default: the shipped model)")
-    p.add_argument("--json", type=Path, required=True, help="where to write the results")
-    p.add_argument("--figure", type=Path, help="figure path (default: next to --json, .png)")
-    p.add_argument("--samples", type=int, default=16, help="futures per start time (default 16)")
-    p.add_argument("--horizon", type=int, default=90, help="frames predicted (default 90 = 3 s)")
-    p.add_argument("--every", type=int, default=30, help="frames between start times (default 30)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--maps", type=int, default=4, help="maps in the figure per source (default 4)")
+    p.add_argument("--split", type=_plans_split, required=True, metavar="{test_holdout,unseen_map}",
+                   help="dataset split of held-out demonstrations: test_holdout or unseen_map, also "
+                        "spelled data:holdout / data:unseen as in `eval hil --maps`")
+    p.add_argument("--model", help="run directory, checkpoint, or the name of a shipped model: 'default' "
+                                   "(the default) or 'paper' (the paper authors' model, trained on real people)")
+    p.add_argument("--json", type=output_file, required=True, help="where to write the results")
+    p.add_argument("--figure", type=output_file, help="figure path (default: next to --json, .png)")
+    p.add_argument("--samples", type=positive_int, default=16, help="futures per start time (default 16)")
+    p.add_argument("--horizon", type=positive_int, default=90, help="frames predicted (default 90 = 3 s)")
+    p.add_argument("--every", type=positive_int, default=30, help="frames between start times (default 30)")
+    p.add_argument("--seed", type=non_negative_int, default=0)
+    p.add_argument("--maps", type=non_negative_int, default=4, help="maps in the figure per source (default 4)")
     p.add_argument("--sources", type=lambda v: v.split(","), default=["vrnn", "rrt"],
                    help="comma-separated plan sources: vrnn, rrt (default: both)")
     p.set_defaults(func=_run_plans, command="eval plans")
@@ -56,6 +80,7 @@ def _run_plans(args: argparse.Namespace) -> int:
     from cocarry.eval.plans import RRTPlans, VRNNPlans, evaluate_plans
     from cocarry.models.checkpoint import load_model
 
+    figure = check_output_file(args.figure or args.json.with_suffix(".png"), "--figure")
     episodes = load_split(args.data, args.split)
     if not episodes:
         raise ValueError(f"{args.data}: split {args.split!r} has no episodes")
@@ -64,9 +89,9 @@ def _run_plans(args: argparse.Namespace) -> int:
         raise ValueError(f"--sources: unknown plan source(s) {unknown}; choose from vrnn, rrt")
     model = load_model(args.model) if "vrnn" in args.sources else None
     history = 30 if model is None else model.history_steps * model.frame_skip  # same start times
-    makers = {"vrnn": lambda: VRNNPlans(model), "rrt": lambda: RRTPlans(history_frames=history)}
+    step = 1 if model is None else model.frame_skip  # ... and the same scored frames
+    makers = {"vrnn": lambda: VRNNPlans(model), "rrt": lambda: RRTPlans(history_frames=history, frame_step=step)}
     names = [p.name for p in episode_files(args.data, args.split)]
-    figure = args.figure or args.json.with_suffix(".png")
     results, panels = {}, []
     for source in args.sources:
         result = evaluate_plans(makers[source](), episodes, n_samples=args.samples, horizon_frames=args.horizon,

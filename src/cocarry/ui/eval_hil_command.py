@@ -2,16 +2,26 @@
 
 Examples::
 
-    cocarry eval hil --robot vrnn-offline --human sim-human --maps unseen --data DATA --episodes 15 \\
+    cocarry eval hil --robot vrnn-offline --human sim-human --maps data:unseen --data DATA --episodes 15 \\
         --out results/hil_vrnn --json results/hil_vrnn.json
-    cocarry eval hil --robot rrt --human data:DATA/test_holdout --maps holdout --data DATA --out OUT --json J
+    cocarry eval hil --robot rrt --human data:DATA/test_holdout --maps data:holdout --data DATA --out OUT --json J
+    cocarry eval hil --robot vrnn --human sim-human --maps unseen --episodes 20 --out OUT --json J
     cocarry eval hil --robot mypkg.mod:factory --human sim-human --maps train --episodes 50 --workers 2 \\
         --backend ray --out OUT --json J
 
-``--maps holdout|unseen`` takes the scenarios (and the ground truth for L2/FD/variance) from the
-dataset's test_holdout / unseen_map demonstrations; any other value is a map set name or a map
-YAML file, sampled with ``--seed``. Every episode is saved under OUT/episodes and cached: a
-killed sweep continues where it stopped when run again.
+``--maps`` is a built-in map set (train, train4, unseen, wall, maze; see ``cocarry maps``) or a map
+YAML file, sampled with ``--seed`` (no ground truth); or ``data:SPLIT`` (``data:holdout``,
+``data:unseen``, ``data:test_holdout``, ``data:unseen_map``, ``data:val``, ...), which takes the
+scenarios, and the ground truth for L2/FD/variance, from the demonstrations of that split of the
+``--data`` dataset. Every episode is saved under OUT/episodes and cached: a killed sweep
+continues where it stopped when run again.
+
+``--clock``: the real-time planners (``vrnn``, ``rrt``) plan on threads of their own, so their
+episodes run paced at 30 Hz of wall time, the robot's actions arriving as late as its compute
+makes them (``realtime``, what a person playing meets; about one episode length of wall time per
+episode and worker). Their ``-offline`` forms wait for every cycle and run as fast as the
+machine allows (``offline``, reproducible). The summary says which clock its numbers came from,
+and for real time adds act latency, plans per second, plan age and fallback frames.
 """
 
 from __future__ import annotations
@@ -20,20 +30,29 @@ import argparse
 import json
 from pathlib import Path
 
+from .args import non_negative_int, output_dir, output_file, positive_int
+
 
 def add_hil(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("hil", help="human-in-the-loop episodes of a robot with a human partner (Tables II, III)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--robot", required=True, help="robot partner: name (vrnn, rrt, ...) or module:factory")
     p.add_argument("--human", default="sim-human", help="human partner, or data:DIR/SPLIT for playback")
-    p.add_argument("--maps", default="holdout", help="holdout | unseen | a map set name | a map YAML file")
-    p.add_argument("--data", type=Path, default=None, help="dataset directory (for holdout/unseen)")
-    p.add_argument("--episodes", type=int, default=None, help="episodes (default: one per demonstration, or 20)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-steps", type=int, default=1000)
-    p.add_argument("--out", type=Path, required=True, help="directory for episodes and the per-episode cache")
-    p.add_argument("--json", type=Path, required=True, help="where to write the summary")
-    p.add_argument("--workers", type=int, default=1, help="local worker processes (default 1)")
+    p.add_argument("--maps", default="data:holdout",
+                   help="a built-in map set (train, unseen, ...) | a map YAML file | data:SPLIT, a dataset split "
+                        "with ground truth (data:holdout, data:unseen, data:val, ...; default data:holdout)")
+    p.add_argument("--data", type=Path, default=None, help="dataset directory (for --maps data:SPLIT)")
+    p.add_argument("--episodes", type=positive_int, default=None, help="episodes (default: one per demonstration, or 20)")
+    p.add_argument("--seed", type=non_negative_int, default=0)
+    p.add_argument("--max-steps", type=positive_int, default=1000)
+    p.add_argument("--out", type=output_dir, required=True, help="directory for episodes and the per-episode cache")
+    p.add_argument("--json", type=output_file, required=True, help="where to write the summary")
+    p.add_argument("--workers", type=positive_int, default=1, help="local worker processes (default 1)")
+    p.add_argument("--clock", choices=("auto", "offline", "realtime"), default="auto",
+                   help="realtime: pace episodes at 30 Hz of wall time and apply the robot's actions as late "
+                        "as its compute time makes them, as a person playing meets it; offline: wait for every "
+                        "action (reproducible); auto (default): realtime for the real-time planners (vrnn, rrt), "
+                        "offline for everything else")
     p.add_argument("--backend", choices=("local", "ray"), default="local")
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local Ray)")
     p.set_defaults(func=run, command="eval hil")
@@ -43,19 +62,32 @@ def run(args: argparse.Namespace) -> int:
     from cocarry.atomic import atomic_write_text
     from cocarry.data.episode import load_episode
     from cocarry.eval.episodes import aggregate, trajectory_comparison
-    from cocarry.eval.runner import run_sweep, tasks_for
+    from cocarry.eval.runner import check_partner, run_sweep, tasks_for
     from cocarry.eval.scenarios import resolve_scenarios
 
     scenarios, truth = resolve_scenarios(args.maps, args.episodes, args.seed, args.data)
-    tasks = tasks_for(scenarios, args.robot, args.human, args.seed, ground_truth=truth, max_steps=args.max_steps)
+    tasks = tasks_for(scenarios, args.robot, args.human, args.seed, ground_truth=truth, max_steps=args.max_steps,
+                      clock=args.clock)
+    for option, spec in (("--robot", args.robot), ("--human", args.human)):
+        try:  # before the sweep writes anything: a partner that cannot play every task
+            check_partner(spec, tasks)
+        except ValueError as exc:
+            raise ValueError(f"{option}: {exc}") from None
     results = run_sweep(tasks, args.out, workers=args.workers, backend=args.backend, ray_address=args.ray_address)
-    summary = {"robot": args.robot, "human": args.human, "maps": args.maps, "seed": args.seed, **aggregate(results)}
+    summary = {"robot": args.robot, "human": args.human, "maps": args.maps, "seed": args.seed, "workers": args.workers,
+               "clock": "offline", **aggregate(results)}  # aggregate says "realtime" when it was
     if all(t is not None for t in truth):
         runs = [load_episode(r["episode"]) for r in results]
         summary["against_ground_truth"] = trajectory_comparison(runs, [load_episode(t) for t in truth])
     summary["per_episode"] = [{k: v for k, v in r.items() if k != "task"} for r in results]
     atomic_write_text(args.json, json.dumps(summary, indent=2))
     t = summary["completion_time_mean_s"]
-    print(f"{args.robot} with {args.human} on {args.maps}: success {100 * summary['success_rate']:.1f} % of "
+    print(f"{args.robot} with {args.human} on {args.maps} ({summary['clock']} clock): success {100 * summary['success_rate']:.1f} % of "
           f"{summary['episodes']}" + ("" if t is None else f", {t:.2f} +/- {summary['completion_time_std_s']:.2f} s"))
+    planner = summary.get("planner")
+    if planner is not None:
+        print(f"  real time: act p99 {summary['act_ms_p99']['max']:.1f} ms (worst episode), "
+              f"{planner['plans_per_s']['mean']:.1f} plans/s, plan age p99 {planner['plan_age_ms_p99']['max']:.0f} ms "
+              f"(worst episode), no plan in {100 * planner['fallback_frame_share']:.1f} % of frames, "
+              f"{planner['degraded_cycles']} degraded cycles")
     return 0

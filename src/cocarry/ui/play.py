@@ -34,7 +34,7 @@ from typing import Any, Callable, Collection, Sequence
 import numpy as np
 
 from ..data.recorder import EpisodeRecorder
-from ..partners.protocol import Partner, checked_action, make_partner, observation
+from ..partners.protocol import Partner, checked_action, close_partners, make_partner, observation
 from ..sim import render
 from ..sim.maps import get_map_set
 from ..sim.scenario import Scenario
@@ -84,6 +84,8 @@ class PlayConfig:
             raise ValueError(f"--max-steps must be >= 1, got {self.max_steps}")
         if not self.fps > 0:
             raise ValueError(f"--fps must be > 0, got {self.fps}")
+        if not 0.0 <= self.dead_zone < 1.0:
+            raise ValueError(f"--dead-zone must be a fraction in [0, 1), got {self.dead_zone}")
         if self.participants is not None and (
             len(self.participants) != 2 or not all(p.strip() for p in self.participants)
         ):
@@ -127,6 +129,10 @@ class PlaySession:
             for role, seed in zip(PEOPLE, seeds[1:])
             if config.drives(role) not in PERSON_DEVICES
         }
+        for role, partner in self.partners.items():
+            warm = getattr(partner, "warmup_ms", 0.0)
+            if warm:
+                self.notify(f"{role} planner warmed up in {warm:.0f} ms (before the first frame)")
         people = {role: config.drives(role) for role in PEOPLE if role not in self.partners}
         self.controls = Controls(
             people,
@@ -234,10 +240,11 @@ class PlaySession:
         self._outcome_frames = max(1, round(OUTCOME_SECONDS * self.config.fps))
 
     def quit(self) -> None:
-        """Stop; an unfinished episode is dropped, finished ones stay saved."""
+        """Stop; an unfinished episode is dropped, finished ones stay saved; partners are closed."""
         self.running = False
         if self.recorder is not None:
             self.recorder.abort()
+        close_partners(*self.partners.values())
 
     # -- one frame -----------------------------------------------------------------------
 
@@ -302,9 +309,9 @@ class PlaySession:
             HELP_LINE,
         ]
         for role, partner in self.partners.items():
-            d = getattr(partner, "diagnostics", None)
-            if d is not None and getattr(d, "cycles", 0):
-                lines.append(f"{role} planner: {d.plan_ms:5.1f} ms per cycle   {d.cycles} cycles   {d.skipped} skipped")
+            stats = getattr(partner, "planning_stats", None)
+            if callable(stats) and self.playing:
+                lines.append(f"{role} planner: " + planner_line(stats()))
         return "\n".join(lines + [text for text, _ in self.messages])
 
     def planner_overlays(self) -> dict[str, Any]:
@@ -339,6 +346,18 @@ class PlaySession:
         lines = self.banner()
         if lines:
             draw_banner(surface, lines, renderer.scale)
+
+
+def planner_line(stats: dict[str, Any]) -> str:
+    """A planner's :meth:`planning_stats` as one HUD line: plans per second, the newest cycle's
+    cost, the tracked plan's age and the frames it had no usable plan."""
+    def ms(key: str) -> str:
+        value = stats.get(key)
+        return "-" if value is None else f"{value:.0f}"
+
+    return (f"{stats.get('plans_per_s', 0.0):4.1f} plans/s   cycle {ms('cycle_ms_p50')} ms   "
+            f"plan age p99 {ms('plan_age_ms_p99')} ms   no plan {stats.get('fallback_frames', 0)} frames"
+            + (f"   degraded {stats['degraded_cycles']}" if stats.get("degraded_cycles") else ""))
 
 
 _BANNER_FONTS: dict[int, Any] = {}

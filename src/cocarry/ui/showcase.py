@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
 import numpy as np
 
 from ..sim import render
+from .args import non_negative_int, output_dir
 from ..sim.maps import get_map_set
 from ..sim.scenario import Scenario
 from ..sim.table_carry import TableCarryEnv
@@ -53,9 +53,9 @@ def run_scripted(scenario: Scenario, max_steps: int = 1000) -> tuple[list[np.nda
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("showcase", help="scripted episode on a training map, rendered to a GIF",
                        description=__doc__)
-    p.add_argument("--out", type=Path, default=Path("results/showcase"), help="output directory")
+    p.add_argument("--out", type=output_dir, default="results/showcase", help="output directory")
     p.add_argument("--map-set", default="train", help="map set name or YAML file (default: train)")
-    p.add_argument("--seed", type=int, default=0, help="picks the scenario (default: 0)")
+    p.add_argument("--seed", type=non_negative_int, default=0, help="picks the scenario (default: 0)")
     p.add_argument("--json", action="store_true", help="print the episode summary as JSON")
     p.set_defaults(func=run, command="showcase")
 

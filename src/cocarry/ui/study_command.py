@@ -15,6 +15,7 @@ from importlib import resources
 from pathlib import Path
 
 from ..ui.input import DEFAULT_DEAD_ZONE
+from .args import fraction, non_negative_int, output_dir, positive_float
 
 _RUN = """\
 Run one participant's session in a window. The participant plays the human end (orange disc,
@@ -47,7 +48,7 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--protocol", type=Path, required=True, metavar="FILE", help="study protocol (YAML)")
     p.add_argument("--participant", required=True, metavar="ID",
                    help="participant id (letters, digits, '_', '-'; counterbalanced orders use its trailing number)")
-    p.add_argument("--seed", type=int, default=None,
+    p.add_argument("--seed", type=non_negative_int, default=None,
                    help="override the protocol's seed (stored in the plan; a resume must use the same)")
 
 
@@ -58,13 +59,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     r = study.add_parser("run", help="run a participant's session in a window", description=_RUN,
                          formatter_class=argparse.RawDescriptionHelpFormatter)
     _common(r)
-    r.add_argument("--out", type=Path, required=True, metavar="DIR", help="study folder (one sub-folder per participant)")
+    r.add_argument("--out", type=output_dir, required=True, metavar="DIR", help="study folder (one sub-folder per participant)")
     r.add_argument("--participant-device", choices=("keyboard", "joystick"), default="keyboard",
                    help="the participant's device for the human end (default: keyboard, W A S D)")
     r.add_argument("--confederate-device", choices=("keyboard", "joystick"), default="keyboard",
                    help="the confederate's device for the robot end in 'human' trials (default: keyboard, arrows)")
-    r.add_argument("--dead-zone", type=float, default=DEFAULT_DEAD_ZONE, help="joystick dead zone (default: %(default)s)")
-    r.add_argument("--scale", type=float, default=1.0, help="window scale (default: 1.0 = 1200 x 600)")
+    r.add_argument("--dead-zone", type=fraction, default=DEFAULT_DEAD_ZONE, help="joystick dead zone (default: %(default)s)")
+    r.add_argument("--scale", type=positive_float, default=1.0, help="window scale (default: 1.0 = 1200 x 600)")
     r.add_argument("--json", action="store_true", help="print a JSON summary of the session at the end")
     r.set_defaults(func=_run, command="study run")
     pl = study.add_parser("plan", help="print a participant's trial order (for the experimenter; writes nothing)",
@@ -75,7 +76,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     a = study.add_parser("analyze", help="analyse a study: Markdown + PNG + CSV report", description=_ANALYZE,
                          formatter_class=argparse.RawDescriptionHelpFormatter)
     a.add_argument("dir", type=Path, metavar="DIR", help="study folder written by 'cocarry study run'")
-    a.add_argument("--out", type=Path, required=True, metavar="REPORT", help="report folder")
+    a.add_argument("--out", type=output_dir, required=True, metavar="REPORT", help="report folder")
     a.add_argument("--json", action="store_true", help="print the analysis as JSON")
     a.set_defaults(func=_analyze, command="study analyze")
     e = study.add_parser("example", help="print the shipped example protocol (turing.yaml)")

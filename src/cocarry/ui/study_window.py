@@ -46,7 +46,7 @@ from ..data.episode import Episode
 from ..data.recorder import EpisodeRecorder
 from ..eval.study import (HUMAN, TURING_QUESTION, ParticipantStore, Plan, PlannedTrial, Protocol, Responses,
                           StudyError, load_protocol)
-from ..partners.protocol import resolve_factory
+from ..partners.protocol import close_partners, resolve_factory
 from ..sim import render
 from .input import DEFAULT_DEAD_ZONE, KEYBOARD_KEY, JoystickLike
 from .play import OUTCOME_TEXT, PlayConfig, PlaySession, draw_banner, held_keys
@@ -311,6 +311,7 @@ class StudyRunner:
         if not session.finished:
             return
         last = session.finished[-1]
+        close_partners(*session.partners.values())  # the trial's planner threads end with its episode
         self.timing.update(episode_wall_s=now - self._episode_started, frame_s_max=self._frame_max)
         session.caption = [OUTCOME_TEXT[last["outcome"]], f"after {last['seconds']:.1f} s"]
         self._frames = self._seconds(self.protocol.outcome_s)

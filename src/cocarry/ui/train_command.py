@@ -20,18 +20,20 @@ import json
 import sys
 from pathlib import Path
 
+from .args import non_negative_int, output_dir, positive_int
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train the VRNN motion model", description=__doc__,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", type=Path, help="dataset directory (train/ and val/ splits)")
-    p.add_argument("--out", type=Path, help="run directory")
+    p.add_argument("--out", type=output_dir, help="run directory")
     p.add_argument("--config", help="YAML configuration file, or the name of a packaged one: 'fast' (reaches the "
                                     "validation plateau in about 9 minutes); missing keys keep their defaults")
-    p.add_argument("--epochs", type=int, help="override the maximum number of epochs")
-    p.add_argument("--seed", type=int, help="override the seed")
+    p.add_argument("--epochs", type=positive_int, help="override the maximum number of epochs")
+    p.add_argument("--seed", type=non_negative_int, help="override the seed")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last.pt")
-    p.add_argument("--threads", type=int, default=1,
+    p.add_argument("--threads", type=positive_int, default=1,
                    help="torch intra-op threads per shard (default 1: the config's 'shards' already runs "
                         "one thread per core, which these small matrix products use better)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")

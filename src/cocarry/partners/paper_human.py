@@ -1,0 +1,194 @@
+"""``paper-human``: a simulated person whose intent comes from the paper authors' model of real
+people (:mod:`cocarry.models.paper`), not from rules this repository wrote.
+
+Every ``replan_s`` the person samples one future of the table from the paper's VRNN given the
+table's history as it perceived it: the team motion that real pairs produced from such a state.
+It then pushes its own end so that the table follows that future, through a person's motor
+layer:
+
+- **perception**: it sees the table's pose and velocity ``delay`` seconds late (its reaction
+  delay), and knows it: it aims at the future pose ``delay + lookahead_s`` after the perceived
+  one;
+- **intent**: one sample per update, its latent draws scaled by ``temperature`` and correlated
+  along the horizon (AR(1), ``CORRELATION``: a person holds one intent for a while rather than
+  re-deciding every step); between updates it keeps following the last one;
+- **push**: the force that keeps the table at the velocity that reaches the aimed-at position
+  in ``delay + lookahead_s`` (its ``effort`` share of the damping, the table's internal model),
+  capped at ``MAX_SPEED``, plus feedback (``gain``) on the velocity error, and a sideways push
+  at its end that keeps the table at its starting heading (``turn_gain``). The future's heading
+  is not followed: the model's d cos / d sin forecasts, the terms its loss weighs least, turn
+  the table by radians within a second where people hold it nearly level;
+- **motor noise**: the hand follows the intended force with a lag (``motor_tau``) plus
+  band-limited tremor (an Ornstein-Uhlenbeck process, SD ``noise``, corner ``noise_hz``); the
+  stick saturates at the unit disk;
+- **hesitation**: a reaction time before the first push (``start_latency``), and idle spells
+  (rate ``hesitation_rate`` per second, mean length ``hesitation_s``) in which the hand lets go.
+
+The motor traits are drawn from the same distributions as ``sim-human``'s people
+(:func:`~cocarry.partners.person.draw_traits`); the model-specific ones from
+:func:`draw_paper_traits`. Traits come from ``traits_seed`` when given (the same person in every
+run), otherwise from the factory's ``rng`` (a stranger); either way the episode's randomness
+comes from ``rng``. The person reads only the protocol's observation: never its partner's
+force, never a partner's plan.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from cocarry.models.checkpoint import load_model
+from cocarry.models.motion import MotionModel
+from cocarry.sim.params import DEFAULT_PARAMS
+from cocarry.sim.scenario import Scenario
+
+from .person import draw_traits
+
+CORRELATION = 0.9  # AR(1) rho of the latent draws along a sampled future (a held intent)
+HORIZON_S = 3.0  # length of each sampled future (s), the planner's horizon
+MAX_SPEED = 65.0  # px/s: the fastest table motion a person asks for (the team tops out near 50)
+_MODELS: dict[str, MotionModel] = {}
+
+
+@dataclass(frozen=True)
+class PaperHumanTraits:
+    """Who the person is. Units in brackets."""
+
+    delay: float  # reaction delay of its perception [s]
+    replan_s: float  # how often it samples a new future [s]
+    lookahead_s: float  # how far along the future it aims [s]
+    temperature: float  # scale of the model's latent noise: its whims [1 = the model's own]
+    effort: float  # share of the damping force it pushes itself [0.5 = half]
+    gain: float  # feedback on velocity error [action per 50 px/s]
+    turn_gain: float  # heading error -> asked turn rate [1/s]
+    noise: float  # tremor SD [action units]
+    noise_hz: float  # tremor corner frequency [Hz]
+    motor_tau: float  # hand lag [s]
+    hesitation_rate: float  # idle spells per second [1/s]
+    hesitation_s: float  # mean idle-spell length [s]
+    start_latency: float  # mean reaction time before the first push [s]
+
+    def to_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+
+def draw_paper_traits(rng: np.random.Generator) -> PaperHumanTraits:
+    """One person: the motor traits as ``sim-human`` draws them, then its own (ranges: a
+    person updates its expectation a few times a second and looks about a second ahead)."""
+    base = draw_traits(rng)
+    return PaperHumanTraits(
+        delay=base.delay, replan_s=float(rng.uniform(0.2, 0.5)), lookahead_s=float(rng.uniform(0.7, 1.2)),
+        temperature=float(rng.uniform(0.8, 1.5)), effort=base.effort, gain=base.gain, turn_gain=base.turn_gain,
+        noise=base.noise, noise_hz=base.noise_hz, motor_tau=base.motor_tau, hesitation_rate=base.hesitation_rate,
+        hesitation_s=base.hesitation_s, start_latency=base.start_latency,
+    )
+
+
+def _model(name: str) -> MotionModel:
+    """The motion model, loaded once per process (one serial engine: a person samples one future)."""
+    if name not in _MODELS:
+        _MODELS[name] = load_model(name, threads=1)
+    return _MODELS[name]
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class PaperHuman:
+    """A person at one end whose intent is sampled from the paper's model (module docstring)."""
+
+    wants_partner_force = False
+
+    def __init__(self, traits: PaperHumanTraits, role: str, rng: np.random.Generator, model: str = "paper",
+                 name: str = "paper-human") -> None:
+        if role not in ("robot", "human"):
+            raise ValueError(f"paper-human role must be 'robot' or 'human', got {role!r}")
+        self.traits, self.role, self.rng, self.name = traits, role, rng, name
+        self.model = _model(model)
+        # a sideways push along (sin th, cos th) turns the table counter-clockwise at the circle end
+        self._sign = 1.0 if role == "human" else -1.0
+        self._scenario: Scenario | None = None
+
+    def reset(self, scenario: dict) -> None:
+        tr, p = self.traits, DEFAULT_PARAMS
+        sc = self._scenario = scenario if isinstance(scenario, Scenario) else Scenario.from_dict(scenario)
+        self._dt = dt = sc.dt
+        self._delay = max(0, round(tr.delay / dt))
+        self._every = max(1, round(tr.replan_s / dt))
+        self._aim = max(1, round(tr.lookahead_s / dt))
+        self._horizon = max(1, round(HORIZON_S / (dt * self.model.frame_skip)))
+        self._state = self.model.incremental(sc)
+        self._seen: list[np.ndarray] = []  # every observed [pose, velocity] row
+        self._future: np.ndarray | None = None
+        self._future_frame = 0
+        self._heading = float(sc.table_init[2])
+        self._t_start = tr.start_latency * float(self.rng.uniform(0.6, 1.4))
+        self._idle_until = -1.0
+        self._hand = np.zeros(2)
+        self._tremor = np.zeros(2)
+        self._n_ab = math.exp(-dt * 2.0 * math.pi * tr.noise_hz)
+        self._n_sd = tr.noise * math.sqrt(1.0 - self._n_ab ** 2)
+        self._h_alpha = 1.0 - math.exp(-dt / tr.motor_tau)
+        self._b = p.linear_damping / p.force_scale  # action per px/s that holds the table's speed
+        self._rot = 2.0 * p.angular_damping / (p.length * p.force_scale)  # sideways action per rad/s
+
+    def _sample(self, frame: int) -> None:
+        noise = self.model.noise(1, self._horizon, self.rng, correlation=CORRELATION)
+        noise *= np.float32(self.traits.temperature)
+        self._future = self.model.rollout_from(self._state.context, self._scenario, 1, self._horizon, noise=noise)[0]
+        self._future_frame = frame
+
+    def _target(self, frame: int) -> np.ndarray:
+        """The sampled future's pose ``delay + lookahead`` after the perceived one (its last
+        pose beyond the horizon)."""
+        ahead = frame - self._future_frame + self._delay + self._aim
+        j = max(math.ceil(ahead / self.model.frame_skip) - 1, 0)
+        return self._future[min(j, len(self._future) - 1)]
+
+    def act(self, obs: dict) -> np.ndarray:
+        if self._scenario is None:
+            raise RuntimeError("PaperHuman.act called before reset(scenario)")
+        tr, dt = self.traits, self._dt
+        frame, t = int(obs["step"]), float(obs["t"])
+        self._seen.append(np.concatenate([obs["table_pose"], obs["table_velocity"]]))
+        perceived = self._seen[max(0, len(self._seen) - 1 - self._delay)]
+        self._state.observe(perceived[:3])
+        if self._future is None or frame - self._future_frame >= self._every:
+            self._sample(frame)
+        target = self._target(frame)
+        x, y, th, vx, vy, _ = perceived.tolist()
+        lead = (self._delay + self._aim) * dt
+        want = (target[:2] - (x, y)) / lead
+        speed = float(np.hypot(*want))
+        if speed > MAX_SPEED:
+            want *= MAX_SPEED / speed
+        turn = tr.turn_gain * _wrap(self._heading - th)
+        side = np.array((math.sin(th), math.cos(th)))
+        push = (tr.effort * self._b * want + tr.gain / 50.0 * (want - (vx, vy))
+                + self._sign * tr.effort * self._rot * turn * side)
+        # reaction time, hesitation: the hand lets go
+        if t > self._t_start and self.rng.random() < tr.hesitation_rate * dt:
+            self._idle_until = t + tr.hesitation_s * float(self.rng.uniform(0.5, 1.5))
+        self._tremor = self._n_ab * self._tremor + self._n_sd * self.rng.standard_normal(2)
+        if t <= self._t_start or t < self._idle_until:
+            self._hand *= 0.3
+        else:
+            self._hand += self._h_alpha * (push + self._tremor - self._hand)
+        r = float(np.hypot(*self._hand))
+        if r > 1.0:
+            self._hand /= r
+        return self._hand.copy()
+
+
+def paper_human(role: str, rng: np.random.Generator, traits_seed: int | None = None,
+                model: str = "paper") -> PaperHuman:
+    """Factory for the built-in partner ``paper-human``: traits from ``traits_seed`` (the same
+    person every time) or from ``rng`` (a stranger); ``model`` any checkpoint (default: the
+    paper's, the point of this family)."""
+    if traits_seed is not None and (isinstance(traits_seed, bool) or not isinstance(traits_seed, int) or traits_seed < 0):
+        raise ValueError(f"paper-human traits_seed must be a non-negative integer, got {traits_seed!r}")
+    traits = draw_paper_traits(rng if traits_seed is None else np.random.default_rng(traits_seed))
+    return PaperHuman(traits, role, rng, model)

@@ -1,0 +1,128 @@
+"""Planning apart from control: a planner's cycles run on a worker thread.
+
+A real-time planner's ``act`` runs at 30 Hz and must answer within a small bound whatever the
+planner is doing. So ``act`` only *submits* what a cycle needs (the newest state, as plain data)
+and *collects* whatever cycle finished last; :class:`PlanningThread` runs the cycles:
+
+- ``submit(frame, request)``: the newest request replaces one that has not started yet (a
+  planner that falls behind plans from the newest state, never from a queue of old ones);
+- the worker runs ``plan(request)`` for one request at a time, as soon as there is one;
+- ``latest()`` returns the newest finished :class:`Finished` (or None), never waiting;
+- ``reset()`` (a new episode) drops the pending request and every result, including that of a
+  cycle still running when it is called.
+
+The planning code must release the GIL for most of a cycle (numba ``nogil`` kernels), or the
+thread that calls ``act`` waits for it. Code that cannot (OMPL calling a Python validity checker)
+hands the GIL over at the interpreter's switch interval; starting a thread lowers that interval
+for the process to :data:`SWITCH_INTERVAL_S` (from Python's 5 ms), so that ``act`` waits at most
+about that long. An exception raised by ``plan`` is re-raised by the next
+``latest()``, so a broken planner fails the episode instead of going quiet.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Generic, TypeVar
+
+R = TypeVar("R")
+SWITCH_INTERVAL_S = 0.0005
+
+
+@dataclass(frozen=True)
+class Finished(Generic[R]):
+    """One finished cycle: the frame its request was made at, the result, and its wall time
+    (s, from the start of the cycle to its end)."""
+
+    frame: int
+    result: R
+    seconds: float
+
+
+class PlanningThread(Generic[R]):
+    """A daemon thread that runs ``plan`` on the newest submitted request (module docstring).
+    ``name`` names the thread (for debuggers and profilers)."""
+
+    def __init__(self, plan: Callable[[Any], R], name: str = "cocarry-planner") -> None:
+        self._plan = plan
+        self._name = name
+        self._cond = threading.Condition()
+        self._request: tuple[int, Any] | None = None
+        self._finished: Finished[R] | None = None
+        self._error: BaseException | None = None
+        self._generation = 0
+        self._busy = False
+        self._closed = False
+        self._thread: threading.Thread | None = None
+        self.completed = 0  # cycles finished since the last reset
+
+    def submit(self, frame: int, request: Any) -> None:
+        """Queue ``request`` (made at ``frame``) for the next cycle, replacing a waiting one."""
+        with self._cond:
+            if self._closed:
+                raise RuntimeError("PlanningThread.submit after close()")
+            self._request = (frame, request)
+            if self._thread is None:
+                sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
+                self._thread = threading.Thread(target=self._run, name=self._name, daemon=True)
+                self._thread.start()
+            self._cond.notify()
+
+    def latest(self) -> Finished[R] | None:
+        """The newest finished cycle since the last reset (None before the first)."""
+        with self._cond:
+            if self._error is not None:
+                error, self._error = self._error, None
+                raise error
+            return self._finished
+
+    @property
+    def busy(self) -> bool:
+        """Whether a cycle is running or a request is waiting."""
+        with self._cond:
+            return self._busy or self._request is not None
+
+    def reset(self) -> None:
+        """Forget the waiting request and all results (a cycle in flight is discarded)."""
+        with self._cond:
+            self._generation += 1
+            self._request = self._finished = self._error = None
+            self.completed = 0
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop the thread (after the cycle in flight, waiting up to ``timeout`` s for it)."""
+        with self._cond:
+            self._closed = True
+            self._request = None
+            self._cond.notify()
+            thread = self._thread
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while self._request is None and not self._closed:
+                    self._cond.wait()
+                if self._closed:
+                    return
+                (frame, request), self._request = self._request, None
+                generation, self._busy = self._generation, True
+            start = time.perf_counter()
+            try:
+                result = self._plan(request)
+                error = None
+            except BaseException as exc:  # handed to the caller by latest()
+                result, error = None, exc
+            took = time.perf_counter() - start
+            with self._cond:
+                self._busy = False
+                if generation != self._generation:
+                    continue
+                if error is not None:
+                    self._error = error
+                else:
+                    self._finished = Finished(frame, result, took)
+                    self.completed += 1
