@@ -132,3 +132,14 @@ def test_options_in_the_partner_spec():
         PlannerConfig(clearance_margin=-1.0)
     planner = make_partner("vrnn-offline?noise_correlation=0.5&clearance_margin=20", "robot", np.random.default_rng(0))
     assert planner.config.noise_correlation == 0.5 and planner.config.clearance_margin == 20.0
+
+
+@pytest.mark.parametrize("options, message", [
+    ({"n_candidates": "1e9x"}, "n_candidates must be an integer, got '1e9x'"),
+    ({"n_candidates": 2.5}, "n_candidates must be an integer"),
+    ({"realtime": 2}, "realtime must be true or false"),
+    ({"horizon_s": float("nan")}, "horizon_s must be a finite number"),
+])
+def test_planner_options_of_the_wrong_type_are_named(options, message):
+    with pytest.raises(ValueError, match=message):
+        PlannerConfig(**options)

@@ -131,16 +131,19 @@ def playback_file(spec: str, task: Task) -> str:
     return files[task.index % len(files)]
 
 
-def check_partner(spec: str, tasks: Sequence[Task]) -> None:
+def check_partner(spec: str, tasks: Sequence[Task], role: str | None = None) -> None:
     """Check a partner spec against a sweep before it starts: a built-in name or import path
-    must name a partner factory (:func:`cocarry.partners.protocol.check_partner_spec`);
-    ``playback`` and ``data:DIR/SPLIT`` must find a demonstration for every task
-    (:func:`playback_file`). Raises ValueError (a PartnerError for factories)."""
+    must name a partner factory (:func:`cocarry.partners.protocol.check_partner_spec`) and,
+    with ``role``, build once with its options (then closed); ``playback`` and
+    ``data:DIR/SPLIT`` must find a demonstration for every task (:func:`playback_file`).
+    Raises ValueError (a PartnerError for factories)."""
     if spec == PLAYBACK or spec.startswith(DATA_PREFIX):
         for task in tasks:
             playback_file(spec, task)
-    else:
-        check_partner_spec(spec)
+        return
+    check_partner_spec(spec)
+    if role is not None:
+        close_partners(make_partner(spec, role, np.random.default_rng(0)))
 
 
 def _partner(spec: str, role: str, task: Task, rng: np.random.Generator):

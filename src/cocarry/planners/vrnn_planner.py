@@ -105,7 +105,7 @@ from __future__ import annotations
 import math
 import time
 import weakref
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -165,6 +165,18 @@ class PlannerConfig:
     model: str | None = None  # checkpoint file, run directory or shipped name ("paper"); None = shipped default
 
     def __post_init__(self) -> None:
+        for f in fields(self):  # options arrive as text from partner specs: say which is wrong
+            value, default = getattr(self, f.name), f.default
+            if isinstance(default, bool):
+                ok = isinstance(value, bool)
+            elif isinstance(default, (int, float)):
+                ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+                ok = ok and (isinstance(value, int) or not isinstance(default, int))
+            else:
+                ok = True
+            if not ok:
+                kind = {bool: "true or false", int: "an integer"}.get(type(default), "a finite number")
+                raise ValueError(f"VRNN planner option {f.name} must be {kind}, got {value!r}")
         if self.n_candidates < 1 or self.plan_every < 1:
             raise ValueError(f"n_candidates and plan_every must be >= 1, got {self.n_candidates}, {self.plan_every}")
         if not (self.horizon_s > 0 and self.lookahead_s >= 0 and self.temperature > 0 and self.max_plan_age_s > 0):

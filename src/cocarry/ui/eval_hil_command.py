@@ -68,9 +68,9 @@ def run(args: argparse.Namespace) -> int:
     scenarios, truth = resolve_scenarios(args.maps, args.episodes, args.seed, args.data)
     tasks = tasks_for(scenarios, args.robot, args.human, args.seed, ground_truth=truth, max_steps=args.max_steps,
                       clock=args.clock)
-    for option, spec in (("--robot", args.robot), ("--human", args.human)):
+    for option, role, spec in (("--robot", "robot", args.robot), ("--human", "human", args.human)):
         try:  # before the sweep writes anything: a partner that cannot play every task
-            check_partner(spec, tasks)
+            check_partner(spec, tasks, role)
         except ValueError as exc:
             raise ValueError(f"{option}: {exc}") from None
     results = run_sweep(tasks, args.out, workers=args.workers, backend=args.backend, ray_address=args.ray_address)
