@@ -13,9 +13,10 @@ and *collects* whatever cycle finished last; :class:`PlanningThread` runs the cy
 
 The planning code must release the GIL for most of a cycle (numba ``nogil`` kernels), or the
 thread that calls ``act`` waits for it. Code that cannot (OMPL calling a Python validity checker)
-hands the GIL over at the interpreter's switch interval; starting a thread lowers that interval
-for the process to :data:`SWITCH_INTERVAL_S` (from Python's 5 ms), so that ``act`` waits at most
-about that long. An exception raised by ``plan`` is re-raised by the next
+hands the GIL over only at the interpreter's switch interval (5 ms by default); a thread made
+with ``switch_interval`` lowers the process's interval to that, so that ``act`` waits at most
+about that long. Planners whose cycles live in nogil kernels leave it alone: a long interval
+also keeps the worker from interrupting ``act`` when a kernel returns. An exception raised by ``plan`` is re-raised by the next
 ``latest()``, so a broken planner fails the episode instead of going quiet.
 """
 
@@ -28,7 +29,6 @@ from dataclasses import dataclass
 from typing import Any, Callable, Generic, TypeVar
 
 R = TypeVar("R")
-SWITCH_INTERVAL_S = 0.0005
 
 
 @dataclass(frozen=True)
@@ -43,11 +43,14 @@ class Finished(Generic[R]):
 
 class PlanningThread(Generic[R]):
     """A daemon thread that runs ``plan`` on the newest submitted request (module docstring).
-    ``name`` names the thread (for debuggers and profilers)."""
+    ``name`` names the thread (for debuggers and profilers); ``switch_interval`` (s), if given,
+    caps the interpreter's GIL switch interval once the thread starts."""
 
-    def __init__(self, plan: Callable[[Any], R], name: str = "cocarry-planner") -> None:
+    def __init__(self, plan: Callable[[Any], R], name: str = "cocarry-planner",
+                 switch_interval: float | None = None) -> None:
         self._plan = plan
         self._name = name
+        self._switch_interval = switch_interval
         self._cond = threading.Condition()
         self._request: tuple[int, Any] | None = None
         self._finished: Finished[R] | None = None
@@ -65,7 +68,8 @@ class PlanningThread(Generic[R]):
                 raise RuntimeError("PlanningThread.submit after close()")
             self._request = (frame, request)
             if self._thread is None:
-                sys.setswitchinterval(min(sys.getswitchinterval(), SWITCH_INTERVAL_S))
+                if self._switch_interval is not None:
+                    sys.setswitchinterval(min(sys.getswitchinterval(), self._switch_interval))
                 self._thread = threading.Thread(target=self._run, name=self._name, daemon=True)
                 self._thread.start()
             self._cond.notify()

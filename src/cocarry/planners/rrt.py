@@ -90,6 +90,9 @@ PLAN_HORIZON = 90  # steps of a recorded plan (3 s, the VRNN's prediction period
 TRACKING_KP = (DEFAULT_KP, DEFAULT_KP, DEFAULT_KP * paths.ROT_WEIGHT)
 _SEED_MODULUS = 2**31 - 1
 _SEARCH_LOCK = threading.Lock()
+# OMPL's search calls the Python validity checker all the time, holding the GIL: hand it over
+# every 0.5 ms (Python's default: 5 ms) so that act waits at most about that long
+SEARCH_SWITCH_INTERVAL_S = 0.0005
 
 
 @dataclass(frozen=True)
@@ -391,7 +394,8 @@ class _Tracking:
         self.tracker: paths.PathTracker | None = None
         self.last_result: Plan | None = None
         self.worker: PlanningThread[Plan] | None = (
-            PlanningThread(self._search, name="cocarry-rrt") if realtime else None)
+            PlanningThread(self._search, name="cocarry-rrt", switch_interval=SEARCH_SWITCH_INTERVAL_S)
+            if realtime else None)
         self.path_frame = 0  # frame the tracked path was planned from
         self._requested = self._adopted = 0  # frames of the newest request and of the newest result taken
         self.searches: list[float] = []  # seconds of each finished background search

@@ -80,8 +80,9 @@ another scores clearly better. With the heading limit, on the 120 sampled unseen
 and 16.08 s. At 0.03 per px: 41/45 and 16.02 s there.
 
 Real time (``realtime=True``, the ``vrnn`` partner). Planning runs apart from control: ``act``
-observes the pose, hands the encoded history to a worker thread
-(:class:`~cocarry.planners.background.PlanningThread`) every ``plan_every`` frames and tracks the
+records the pose, hands the history to a worker thread
+(:class:`~cocarry.planners.background.PlanningThread`), which encodes it and plans, every
+``plan_every`` frames, and tracks the
 newest finished plan, aligned by its age (the frames since the history it was planned from), so
 ``act`` returns in about a millisecond whatever the worker is doing. The costs of the first
 calls (kernel loading, compilation caches) are paid when the planner is made, by cycles on a
@@ -111,7 +112,7 @@ from typing import Any
 import numpy as np
 
 from cocarry.models.checkpoint import load_model
-from cocarry.models.motion import Context, MotionModel
+from cocarry.models.motion import Context, IncrementalState, MotionModel
 from cocarry.partners.protocol import observation
 from cocarry.sim import geometry
 from cocarry.sim.scenario import Scenario
@@ -199,10 +200,27 @@ class _Request:
     scenario: Scenario
     packed: geometry.PackedScenes
     frame: int
-    context: Context
+    history: "_History"
     tracked: np.ndarray | None
     tracked_frame: int
     level: int
+
+
+@dataclass(frozen=True)
+class _History:
+    """The table's poses up to a frame and the encoder that takes them in. In real time the
+    encoding runs on the planning thread (it is the only one to touch ``state``): ``act`` just
+    appends poses, and a cycle first feeds ``state`` the ones it has not seen, up to ``seen``."""
+
+    state: IncrementalState
+    poses: list[np.ndarray]  # appended to by act; a cycle reads only the first ``seen``
+    seen: int
+
+    def context(self) -> Context:
+        """The encoding of the first ``seen`` poses (catching the encoder up first)."""
+        for pose in self.poses[self.state.frames_seen:self.seen]:
+            self.state.observe(pose)
+        return self.state.context
 
 
 @dataclass(frozen=True)
@@ -281,6 +299,7 @@ class VRNNPlanner:
         self._scenario = scenario if isinstance(scenario, Scenario) else Scenario.from_dict(scenario)
         self._packed = geometry.as_packed(self._scenario)
         self._state = self.model.incremental(self._scenario)
+        self._poses: list[np.ndarray] = []  # every pose of the episode, in frame order
         self._plan: np.ndarray | None = None
         self._plan_frame = 0
         self._requested = -self.config.plan_every  # frame of the last request to the worker
@@ -296,7 +315,10 @@ class VRNNPlanner:
         if self._scenario is None:
             raise RuntimeError("VRNNPlanner.act called before reset(scenario)")
         frame = int(obs["step"])
-        self._state.observe(np.asarray(obs["table_pose"], dtype=np.float64))
+        pose = np.array(obs["table_pose"], dtype=np.float64)
+        if not np.isfinite(pose).all() or pose.shape != (3,):
+            raise ValueError(f"VRNNPlanner: table_pose must be 3 finite numbers, got {obs['table_pose']!r}")
+        self._poses.append(pose)
         if not self.config.realtime:
             if self._plan is None or frame - self._plan_frame >= self.config.plan_every:
                 start = time.perf_counter()
@@ -308,16 +330,18 @@ class VRNNPlanner:
             finished = self._worker.latest()
             if finished is not None and finished.frame > self._adopted:
                 self._adopt(finished.frame, finished.result, finished.seconds)
-            if frame - self._requested >= self.config.plan_every:
-                self._worker.submit(frame, self._request(frame))
-                self._requested = frame
         waypoint = self._waypoint(frame)
         if waypoint is None:
             self.diagnostics.fallback_frames += 1
-            return self._comply(obs)
-        action = self.controller.act(obs, waypoint)
-        if self.config.allocation == "team":  # co-planning: apply this end's share
-            action = action[:2] if self.role == "robot" else action[2:]
+            action = self._comply(obs)
+        else:
+            action = self.controller.act(obs, waypoint)
+            if self.config.allocation == "team":  # co-planning: apply this end's share
+                action = action[:2] if self.role == "robot" else action[2:]
+        # the request goes out last: the woken worker then takes the GIL after the action is made
+        if self._worker is not None and frame - self._requested >= self.config.plan_every:
+            self._worker.submit(frame, self._request(frame))
+            self._requested = frame
         return action
 
     @property
@@ -334,7 +358,8 @@ class VRNNPlanner:
     # -- planning -----------------------------------------------------------------------
 
     def _request(self, frame: int) -> _Request:
-        return _Request(self._scenario, self._packed, frame, self._state.context, self._plan, self._plan_frame, self._level)
+        history = _History(self._state, self._poses, len(self._poses))
+        return _Request(self._scenario, self._packed, frame, history, self._plan, self._plan_frame, self._level)
 
     def _run_cycle(self, request: _Request) -> _Cycle:
         """One planning cycle (on the worker thread in real time): sample, score, choose."""
@@ -342,7 +367,7 @@ class VRNNPlanner:
         n, horizon = self.levels[request.level]
         noise = self.model.noise(n, horizon, self.rng, correlation=c.noise_correlation)
         noise *= np.float32(c.temperature)
-        futures = self.model.rollout_from(request.context, request.scenario, n, horizon, noise=noise)
+        futures = self.model.rollout_from(request.history.context(), request.scenario, n, horizon, noise=noise)
         scores, _ = score_candidates(futures, request.packed, c.collision_penalty, c.goal_bonus,
                                      c.clearance_margin, c.clearance_penalty, c.rotation_penalty)
         if c.consistency > 0.0 and request.tracked is not None:
@@ -399,7 +424,7 @@ class VRNNPlanner:
     def planning_stats(self) -> dict[str, Any]:
         """This episode's planning, JSON-ready (ms; plans per second of episode time)."""
         d = self.diagnostics
-        frames = max(1, self._state.frames_seen) if self._scenario is not None else 1
+        frames = max(1, len(self._poses)) if self._scenario is not None else 1
         ages = np.asarray(d.plan_age_frames, dtype=np.float64) * FRAME * 1e3
         cycle = np.asarray(d.history_ms)
         pct = (lambda v, q: float(np.percentile(v, q)) if v.size else None)
