@@ -176,11 +176,13 @@ ZERO_OK = {"--seed", "--maps"}  # 0 is a valid seed and a valid number of figure
 FLOATS = {"--fps", "--scale"}  # 1.5 is valid there
 
 
-@pytest.mark.parametrize("value", ["0", "-1", "1.5", "many"])
-@pytest.mark.parametrize("argv, option", COUNTS, ids=[f"{' '.join(a[:2])} {o}" for a, o in COUNTS])
+BAD_COUNTS = [(argv, option, value) for argv, option in COUNTS for value in ("0", "-1", "1.5", "many")
+              if not (value == "0" and option in ZERO_OK) and not (value == "1.5" and option in FLOATS)]
+
+
+@pytest.mark.parametrize("argv, option, value", BAD_COUNTS,
+                         ids=[f"{' '.join(a[:2])} {o} {v}" for a, o, v in BAD_COUNTS])
 def test_bad_counts_stop_at_the_parser(ctx, capsys, argv, option, value):
-    if (value == "0" and option in ZERO_OK) or (value == "1.5" and option in FLOATS):
-        pytest.skip(f"{option} {value} is valid")
     before = tree(ctx["root"])
     code, err = run_inprocess([*fill(argv, ctx), option, value], capsys)
     assert_clean_error(code, err, f"argument {option}", repr(value))
