@@ -206,22 +206,6 @@ def test_clearance_and_reward():
     assert r == pytest.approx(expected)
 
 
-def test_fused_reward_and_classify_equal_the_separate_kernels():
-    rng = np.random.default_rng(5)
-    a = scene([[480, 300], [720, 180], [720, 420]], goal=(960, 300))
-    b = scene([[200, 100]], goal=(1000, 500))
-    packed = g.PackedScenes.from_scenarios([a, b])
-    n = 3000
-    poses = np.c_[rng.uniform(0, 1200, n), rng.uniform(0, 600, n), rng.uniform(0, 2 * math.pi, n)]
-    idx = rng.integers(0, 2, n)
-    for parallel in (False, True):
-        reward, code = g.reward_and_classify(poses, packed, idx, parallel=parallel)
-        assert code.dtype == np.int8 and reward.dtype == np.float64
-        assert np.array_equal(reward, g.shaped_reward(poses, packed, idx, parallel=parallel))
-        assert np.array_equal(code, g.classify(poses, packed, idx, parallel=parallel))
-    assert set(np.unique(code)) == {g.NONE, g.SUCCESS, g.OBSTACLE, g.WALL}
-
-
 def test_clearance_one_equals_the_batched_clearance():
     rng = np.random.default_rng(6)
     sc = scene([[480, 300], [720, 180]])
@@ -235,7 +219,7 @@ def test_clearance_one_equals_the_batched_clearance():
 
 def test_kernels_release_the_gil():
     # the planner runs them from a background thread (scoring calls the per-pose functions)
-    kernels = [g._classify_kernel, g._clearance_kernel, g._reward_kernel, g._reward_outcome_kernel]
+    kernels = [g._classify_kernel, g._clearance_kernel, g._reward_kernel]
     for run in kernels:
         for build in (run.serial, run.threaded):
             assert build.targetoptions.get("nogil") is True, build

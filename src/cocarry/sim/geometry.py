@@ -316,21 +316,6 @@ def _reward_rows(points, scene_of, goals, rects, n_obs, window, out):
         out[i] = reward_one(points[i, 0], points[i, 1], goals[s], rects[s], n_obs[s], window[0], window[1])
 
 
-def _reward_outcome_rows(poses, scene_of, goals, goal_polys, rects, polys, n_obs, window, reward, code):
-    n = poses.shape[0]
-    chunks = min(n, 256)
-    for c in nb.prange(chunks):
-        parts = np.empty((3, 4, 2))
-        for i in range(c * n // chunks, (c + 1) * n // chunks):
-            s = scene_of[i]
-            x, y = poses[i, 0], poses[i, 1]
-            reward[i] = reward_one(x, y, goals[s], rects[s], n_obs[s], window[0], window[1])
-            code[i] = classify_one(
-                x, y, poses[i, 2], goals[s], goal_polys[s],
-                rects[s], polys[s], n_obs[s], window[0], window[1], parts,
-            )
-
-
 def compile_twice(fn):
     """One kernel source compiled serially and with threads; returns a size-based dispatcher."""
     serial = nb.njit(cache=True, nogil=True)(fn)
@@ -351,7 +336,6 @@ def compile_twice(fn):
 _classify_kernel = compile_twice(_classify_rows)
 _clearance_kernel = compile_twice(_clearance_rows)
 _reward_kernel = compile_twice(_reward_rows)
-_reward_outcome_kernel = compile_twice(_reward_outcome_rows)
 
 
 # ----------------------------------------------------------------------------- public API
@@ -418,17 +402,3 @@ def shaped_reward(
     out = np.empty(p.shape[0])
     _reward_kernel(p, idx, sc.goals, sc.obstacle_rects, sc.n_obstacles, sc.window, out, parallel=parallel)
     return out
-
-
-def reward_and_classify(
-    poses: np.ndarray, scene: Scenario | PackedScenes, scene_index: np.ndarray | None = None,
-    parallel: bool | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """``shaped_reward`` (float64) and ``classify`` (int8) of pose rows [x, y, theta] in one
-    pass over the poses; equal to the two calls."""
-    p, sc, idx = _prepare(poses, scene, scene_index, 3)
-    reward = np.empty(p.shape[0])
-    code = np.empty(p.shape[0], dtype=np.int8)
-    _reward_outcome_kernel(p, idx, sc.goals, sc.goal_polys, sc.obstacle_rects, sc.obstacle_polys, sc.n_obstacles,
-                           sc.window, reward, code, parallel=parallel)
-    return reward, code
