@@ -16,8 +16,12 @@ thread that calls ``act`` waits for it. Code that cannot (OMPL calling a Python 
 hands the GIL over only at the interpreter's switch interval (5 ms by default); a thread made
 with ``switch_interval`` lowers the process's interval to that, so that ``act`` waits at most
 about that long. Planners whose cycles live in nogil kernels leave it alone: a long interval
-also keeps the worker from interrupting ``act`` when a kernel returns. An exception raised by ``plan`` is re-raised by the next
-``latest()``, so a broken planner fails the episode instead of going quiet.
+also keeps the worker from interrupting ``act`` when a kernel returns. An exception raised by
+``plan`` is re-raised by the next ``latest()``, so a broken planner fails the episode instead of
+going quiet.
+
+:func:`planning_summary` is the one form in which real-time planners report an episode
+(``planning_stats()``, stored with each real-time episode).
 """
 
 from __future__ import annotations
@@ -26,7 +30,9 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Generic, TypeVar
+from typing import Any, Callable, Generic, Sequence, TypeVar
+
+import numpy as np
 
 R = TypeVar("R")
 
@@ -130,3 +136,31 @@ class PlanningThread(Generic[R]):
                 else:
                     self._finished = Finished(frame, result, took)
                     self.completed += 1
+
+
+def planning_summary(mode: str, cycle_s: Sequence[float], plan_ages: Sequence[int], frames: int, dt: float,
+                     fallback_frames: int, **extra: Any) -> dict[str, Any]:
+    """An episode's planning as JSON-ready numbers: ``cycle_s`` the wall time of each finished
+    cycle (s), ``plan_ages`` the age of the tracked plan at each frame it was tracked (frames
+    of ``dt`` s), ``frames`` the frames the planner acted in; reported in ms and plans per
+    second of episode time, with ``extra`` entries as given."""
+    cycle = np.asarray(cycle_s, dtype=np.float64) * 1e3
+    ages = np.asarray(plan_ages, dtype=np.float64) * dt * 1e3
+    frames = max(1, frames)
+
+    def pct(v: np.ndarray, q: float) -> float | None:
+        return float(np.percentile(v, q)) if v.size else None
+
+    return {
+        "mode": mode,
+        **extra,
+        "cycles": int(cycle.size),
+        "plans_per_s": cycle.size / (frames * dt),
+        "cycle_ms_p50": pct(cycle, 50),
+        "cycle_ms_p99": pct(cycle, 99),
+        "fallback_frames": fallback_frames,
+        "frames": frames,
+        "plan_age_ms_p50": pct(ages, 50),
+        "plan_age_ms_p99": pct(ages, 99),
+        "plan_age_ms_max": pct(ages, 100),
+    }

@@ -76,7 +76,7 @@ from cocarry.sim import geometry
 from cocarry.sim.scenario import Scenario
 
 from . import paths
-from .background import PlanningThread
+from .background import PlanningThread, planning_summary
 from .control import DEFAULT_KP, EndController, ForceSource, Normalize, Role, TeamController
 
 # OMPL prints three "Info:" lines per solve otherwise.
@@ -570,26 +570,12 @@ class DecRRT(RRTPartner):
             self._tracking.worker.close()
 
     def planning_stats(self) -> dict[str, Any]:
-        """This episode's searches, JSON-ready (ms; searches per second of episode time)."""
+        """This episode's searches (:func:`~cocarry.planners.background.planning_summary`)."""
         t = self._tracking
         if t is None:
             return {}
-        frames = max(1, len(t.path_ages) + self.fallback_frames)
-        search = np.asarray(t.searches) * 1e3
-        ages = np.asarray(t.path_ages, dtype=np.float64) * t.scenario.dt * 1e3
-        pct = (lambda v, q: float(np.percentile(v, q)) if v.size else None)
-        return {
-            "mode": "realtime" if self.realtime else "offline",
-            "cycles": len(t.searches),
-            "plans_per_s": len(t.searches) / (frames * t.scenario.dt),
-            "cycle_ms_p50": pct(search, 50),
-            "cycle_ms_p99": pct(search, 99),
-            "fallback_frames": self.fallback_frames,
-            "frames": frames,
-            "plan_age_ms_p50": pct(ages, 50),
-            "plan_age_ms_p99": pct(ages, 99),
-            "plan_age_ms_max": float(ages.max()) if ages.size else None,
-        }
+        return planning_summary("realtime" if self.realtime else "offline", t.searches, t.path_ages,
+                                len(t.path_ages) + self.fallback_frames, t.scenario.dt, self.fallback_frames)
 
     def _tracking_now(self) -> _Tracking | None:
         return self._tracking

@@ -117,7 +117,7 @@ from cocarry.partners.protocol import observation
 from cocarry.sim import geometry
 from cocarry.sim.scenario import Scenario
 
-from .background import PlanningThread
+from .background import PlanningThread, planning_summary
 from .control import EndController, TeamController
 from .scoring import plan_deviation, score_candidates
 from .rrt import TRACKING_KP
@@ -128,8 +128,7 @@ FRAME = 1.0 / 30.0
 DEGRADE_LEVELS = ((1.0, 1.0), (0.75, 1.0), (0.5, 1.0), (0.5, 0.0), (0.25, 0.0))
 MIN_CANDIDATES = 4
 _MODELS: dict[str | None, MotionModel] = {}
-# model -> warm-up seconds: paid once per model and process
-_WARM: "weakref.WeakKeyDictionary[Any, float]" = weakref.WeakKeyDictionary()
+_WARM: "weakref.WeakSet[Any]" = weakref.WeakSet()  # models warmed up in this process
 
 
 def shared_model(path: str | None = None) -> MotionModel:
@@ -422,34 +421,18 @@ class VRNNPlanner:
         return self._plan
 
     def planning_stats(self) -> dict[str, Any]:
-        """This episode's planning, JSON-ready (ms; plans per second of episode time)."""
+        """This episode's planning (:func:`~cocarry.planners.background.planning_summary`)."""
         d = self.diagnostics
-        frames = max(1, len(self._poses)) if self._scenario is not None else 1
-        ages = np.asarray(d.plan_age_frames, dtype=np.float64) * FRAME * 1e3
-        cycle = np.asarray(d.history_ms)
-        pct = (lambda v, q: float(np.percentile(v, q)) if v.size else None)
-        return {
-            "mode": "realtime" if self.config.realtime else "offline",
-            "warmup_ms": self.warmup_ms,
-            "cycles": d.cycles,
-            "plans_per_s": d.cycles / (frames * FRAME),
-            "cycle_ms_p50": pct(cycle, 50),
-            "cycle_ms_p99": pct(cycle, 99),
-            "late_cycles": d.late,
-            "degraded_cycles": d.degraded,
-            "fallback_frames": d.fallback_frames,
-            "frames": frames,
-            "plan_age_ms_p50": pct(ages, 50),
-            "plan_age_ms_p99": pct(ages, 99),
-            "plan_age_ms_max": float(ages.max()) if ages.size else None,
-        }
+        return planning_summary(
+            "realtime" if self.config.realtime else "offline", [ms / 1e3 for ms in d.history_ms],
+            d.plan_age_frames, len(self._poses) if self._scenario is not None else 1, FRAME,
+            d.fallback_frames, warmup_ms=self.warmup_ms, late_cycles=d.late, degraded_cycles=d.degraded)
 
 
 def _warm_up(planner: VRNNPlanner) -> float:
     """Run the planner's cycles once at every rung on a scene of its own (first calls of the
     kernels, caches), once per model and process; returns the seconds it took (0 when done)."""
-    key = planner.model
-    if key in _WARM:
+    if planner.model in _WARM:
         return 0.0
     start = time.perf_counter()
     scene = Scenario(table_init=np.array([300.0, 300.0, 0.0]), goal=np.array([900.0, 300.0]),
@@ -464,8 +447,8 @@ def _warm_up(planner: VRNNPlanner) -> float:
                               still, still))
     for level in range(1, len(probe.levels)):
         probe._run_cycle(replace(probe._request(2), level=level))
-    _WARM[key] = time.perf_counter() - start
-    return _WARM[key]
+    _WARM.add(planner.model)
+    return time.perf_counter() - start
 
 
 def _factory(realtime: bool):
