@@ -15,9 +15,9 @@ output goes through :func:`~cocarry.partners.protocol.checked_action`. A partner
 ``clock`` (:mod:`cocarry.data.pacing`): ``"offline"`` (reproducible) waits for every ``act``;
 ``"realtime"`` paces the steps at 30 Hz of wall time and applies the robot's actions as
 late as its compute time makes them; ``"auto"`` (default) is realtime for partners that plan
-in real time (``vrnn``, ``rrt``) and offline for all others. A realtime episode stores its timing in ``extra["timing"]``
-and, for a robot with ``planning_stats()`` (the real-time planners), that dict in
-``extra["planner"]``.
+in real time (``vrnn``, ``rrt``) and offline for all others. A realtime episode stores its
+timing in ``extra["timing"]`` and, for a robot with ``planning_stats()`` (the real-time
+planners), that dict in ``extra["planner"]``.
 """
 
 from __future__ import annotations
@@ -113,7 +113,7 @@ def run_episode(
                     a_r = new
                 else:
                     pending = (t + lag, new)
-            if pending is not None or t < robot_free - 1:
+            if pending is not None:  # the robot is still computing: its previous action holds
                 pacer.held_frames += 1
         a_h = checked_action(human, human.act(observation(t * dt, t, row, last_h, last_r if human_pf else None)), "human")
         if plan_source is not None:

@@ -114,7 +114,7 @@ def playback_file(spec: str, task: Task) -> str:
         if task.ground_truth is None:
             raise ValueError(f"{spec!r} replays the ground truth of each scenario, but task {task.index} "
                              f"({task.scenario.get('name') or 'unnamed scenario'}) has none: take scenarios "
-                             "from a dataset split (--maps holdout|unseen)")
+                             "from a dataset split (--maps data:holdout or data:unseen)")
         return task.ground_truth
     root, split = playback_source(spec)
     matches = _split_index(str(root), split).get(_scenario_key(task.scenario), [])

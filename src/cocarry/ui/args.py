@@ -41,12 +41,16 @@ def non_negative_int(text: str) -> int:
     return value
 
 
-def fraction(text: str) -> float:
-    """A number in [0, 1) (dead zones: a share of full deflection)."""
+def _number(text: str) -> float:
     try:
-        value = float(text)
+        return float(text)
     except (TypeError, ValueError):
         raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+
+
+def fraction(text: str) -> float:
+    """A number in [0, 1) (dead zones: a share of full deflection)."""
+    value = _number(text)
     if not 0.0 <= value < 1.0:
         raise argparse.ArgumentTypeError(f"must be a number in [0, 1), got {text!r}")
     return value
@@ -54,10 +58,7 @@ def fraction(text: str) -> float:
 
 def positive_float(text: str) -> float:
     """A finite number > 0."""
-    try:
-        value = float(text)
-    except (TypeError, ValueError):
-        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    value = _number(text)
     if not (math.isfinite(value) and value > 0):
         raise argparse.ArgumentTypeError(f"must be a number > 0, got {text!r}")
     return value
