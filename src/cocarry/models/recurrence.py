@@ -4,10 +4,8 @@ backward passes through time: what makes a training step cheap.
 Only four things in a VRNN window are sequential: the posterior (it reads the GRU state), the
 latent sample, phi_z and the GRU stack. Everything else (phi_x, the prior, the decoder, the
 losses) runs on the whole window at once outside, in ordinary autograd. Differentiated by
-autograd, the loop cost one graph node per small operation (~45 per step forward, as many
-back), and one weight-gradient product per step and layer on 64-row matrices, far below the
-cores' speed; the backward pass ran in autograd's engine, the forward in Python, and two
-threads on two shards of a batch gained only 1.07x. Here:
+autograd, the loop would cost one graph node per small operation and one weight-gradient product
+per step and layer on batch-sized matrices, and it would hold the GIL. Here:
 
 - the forward loop is a numba kernel (:mod:`.kernels`' register-tiled products, no graph)
   that keeps, per step, only the activations the backward pass needs, in time-major buffers;
@@ -17,10 +15,9 @@ threads on two shards of a batch gained only 1.07x. Here:
 - every weight gradient is then one torch matrix product over all T x B rows of the window;
 - both kernels release the GIL, so the shards of a batch run on both cores at once.
 
-One optimiser step of the default model on a batch of 64 windows (T = 120), 2 cores,
-``benchmarks/bench_training.py``: 222 ms on one thread against 461 ms with autograd, and 121 ms
-in two shards against 423 ms (3.5x). The tests check the losses and every parameter's
-gradient against autograd through the model's own building blocks, in float64.
+The tests check the losses and every parameter's gradient against autograd through the model's
+own building blocks, in float64; ``benchmarks/bench_training.py`` measures the speed (numbers in
+``docs/experiments.md``).
 
 Notation, per step t with h the top GRU layer's state before the step:
 a1 = relu(enc_x[t] + h W_eh^T), a2 = relu(a1 W_e2^T + b_e2), [mu, lv] = a2 W_q^T + b_q,

@@ -20,71 +20,28 @@ Every ``plan_every`` frames the planner
    grasp-matrix allocation after subtracting the partner's force, sensed or estimated
    (:mod:`cocarry.planners.control`).
 
-Why correlated draws. With the model's own independent draws the 64 futures of the shipped
-model end within about 10 px of each other after 3 s; when that bundle heads for an obstacle
-there is nothing else to choose. With rho = 0.9 they spread about 4x wider, and the best of them
-lies closer to what the team really did. Against simulated people (sim-human, seed 0) on the
-dataset's 15 unseen-map scenarios success went from 10/15 to 15/15 (the earlier checkpoint,
-planning every third frame); with the shipped checkpoint and these defaults it is 15/15 there
-and 38/40 on 40 sampled unseen configurations (seed 1).
+Defaults and why (the measurements behind them: ``docs/experiments.md``, "VRNN planner
+defaults"):
 
-Why replan every third frame. Replanning at every frame picks a fresh best among fresh
-random candidates 30 times a second, so the plan the robot tracks keeps switching between ways
-round an obstacle while its partner commits to one. On the 40 unseen configurations above
-(earlier checkpoint), planning every frame succeeded 30/40, every third frame 36/40.
-
-How fast it can be. The simulated person regulates the table's speed (it pushes less when
-the table goes faster than it likes), so a robot cannot simply push the team faster; what it
-adds is leading: it keeps pushing along its plan while the person hesitates, slows near an
-obstacle or dithers between routes. Against ``follower``, an ideal follower that senses the
-person's push and adds the same (``effort=match``) or full force the same way (``effort=full``),
-the same people took 18.76 s and 17.13 s on the 40 sampled unseen configurations above (95 %
-and 90 % success), and 18.34 s and 19.01 s on the dataset's unseen scenarios; this planner
-16.28 s and 16.40 s; on 120 sampled unseen configurations (seed 1) 113/120 and 16.30 s (SD
-1.9 s, so a 40-episode mean is only good to about 0.3 s). In cruise the team moves at 43.5
-px/s, the person's own preferred speed, so what remains is path length: a run's completion
-time grows by 0.029 s per px of path, and the paths exceed the shortest one taken in the same
-configuration (by other people) by 33 px on average, about a second. A shortest-path terminal
-value in the score (the distance to the goal round the obstacles, at 0.1 and 0.3 per px) made
-it cut closer and argue with its partner about the way round: 35/40 both, 16.45 s and 16.78 s.
-A straight-line progress term (0.15 per px of the candidate's approach to the goal) steered
-into obstacles and round them: 110/120, 17.0 s. Priming the history with the table at rest
-(so the first plans come from a full observation period, as in training) started faster but
-failed more: 109/120, 16.13 s.
-
-Why the heading error is capped (``heading_limit``, 0.35 rad). The best of 64 candidates is
-often one that turns the table more than people do: a turn swings an end towards the goal
-(touching the X with any part ends the episode) or away from an obstacle. With no cap the chosen
-plans turned the table 0.52 rad over the 1.5 s lookahead on average (120 sampled unseen
-configurations), the team then turned it 0.19 rad and the dataset's people 0.10 rad. At the
-heading gain of 15 per rad the torque was most of the wrench (|Mz| 9-13 against |F| 5-9 from 0.1
-to 1.5 s), so the robot's full-strength push went largely into turning a table its partner held
-straight, and the team got going and travelled more slowly. Capping the error the controller
-sees at 0.35 rad keeps small corrections as they were and stops extreme plans from taking over
-the push: 112/120 and 15.74 s on those 120 configurations against 113/120 and 16.30 s uncapped
-(paired over the 108 both completed: -0.51 s, SE 0.19), and 42/45 with 16.08 s against 42/45
-with 16.56 s on the dataset's unseen scenarios (seeds 0-2). Charging the candidates for turning
-instead (``rotation_penalty``, per rad turned, in the score) made the plans turn like people
-(0.19 rad) and was as fast, but collided more in the dataset's tight scenarios: at 1 per rad
-114/120 and 15.95 s, and 39/45 on the dataset's unseen scenarios; at 3 per rad 112/120, 15.68 s
-and 11/15 with seed 0. The gains themselves are the best of those tried: a heading gain of 5 or
-30 per rad instead of 15 gave 12/15 and 14/15 on the dataset's unseen scenarios.
-
-Why a consistency cost (``consistency``, 0.1 per px). Each cycle draws fresh candidates, so the
-best of them can lie on another way round an obstacle than the plan the robot is tracking, and
-the robot would switch while its partner has committed to the first. Charging each candidate for
-its mean distance from the rest of the tracked plan keeps the robot on one way round unless
-another scores clearly better. With the heading limit, on the 120 sampled unseen configurations:
-116/120 and 15.80 s against 112/120 and 15.74 s without it (paired over the 110 both completed:
--0.17 s, SE 0.14); on the dataset's unseen scenarios (seeds 0-2) 44/45 and 16.21 s against 42/45
-and 16.08 s. At 0.03 per px: 41/45 and 16.02 s there.
+- ``noise_correlation`` 0.9: the model's own independent draws end within a few px of each
+  other after 3 s; correlated draws spread the candidates over different ways round an
+  obstacle, and the best of them lies closer to what people did.
+- ``plan_every`` 3 frames: replanning every frame switches the tracked plan between ways round
+  an obstacle while the partner commits to one.
+- ``heading_limit`` 0.35 rad: the best of 64 candidates often turns the table far more than
+  people do; the cap keeps small corrections and stops such plans from spending the push on
+  turning.
+- ``consistency`` 0.1 per px: keeps the robot on one way round an obstacle once it tracks it,
+  unless another candidate scores clearly better.
+- ``rotation_penalty`` 0 (off): charging turns made plans turn like people's but collided more
+  in tight scenarios.
 
 Real time (``realtime=True``, the ``vrnn`` partner). Planning runs apart from control: ``act``
 records the pose, hands the history to a worker thread
 (:class:`~cocarry.planners.background.PlanningThread`), which encodes it and plans, every
 ``plan_every`` frames, and tracks the
 newest finished plan, aligned by its age (the frames since the history it was planned from), so
-``act`` returns in about a millisecond whatever the worker is doing. The costs of the first
+``act`` never waits for the worker. The costs of the first
 calls (kernel loading, compilation caches) are paid when the planner is made, by cycles on a
 warm-up scene (``warmup_ms`` in :meth:`VRNNPlanner.planning_stats`). When a cycle takes longer
 than ``plan_every`` frames the next ones plan with fewer candidates and then a shorter horizon
