@@ -49,7 +49,9 @@ ATTRIBUTION = (
     "VRNN weights trained on real human-human demonstrations by the authors of 'It Takes Two: "
     "Learning to Plan for Human-Robot Cooperative Carrying' (Ng et al., 2023; code MIT License, "
     "copyright 2023 Eley Ng), published in the repository of Yang and Mavrogiannis, 'Implicit "
-    "Communication in Human-Robot Collaborative Transport' (2025, BSD-3-Clause)."
+    "Communication in Human-Robot Collaborative Transport' (2025; "
+    "github.com/fluentrobotics/icmpc_collab_transport, BSD-3-Clause, copyright (c) 2025 "
+    "Fluent Robotics Lab)."
 )
 
 
