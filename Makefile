@@ -21,12 +21,14 @@ venv: $(STAMP)
 # Xvfb and xdotool drive the GUI tests in a real (virtual) X display; ImageMagick's `import`
 # takes their screenshots (tests/test_play_gui.py skips both window tests without any of the three).
 # Chromium and its WebDriver run the browser tests of `cocarry serve` (tests/test_serve_browser.py,
-# headless; skipped without them).
+# headless; skipped without them). ROS 1 (roscore, rospy and the message packages) runs the robot
+# bridge's tests over real topics (tests/test_robot_ros.py; skipped without roscore).
 system-deps:
 	@if ! command -v Xvfb >/dev/null || ! command -v xdotool >/dev/null || ! command -v import >/dev/null \
-		|| ! command -v chromium >/dev/null || ! command -v chromedriver >/dev/null; then \
-		if [ "$$(id -u)" = 0 ]; then apt-get update -qq && apt-get install -y -qq xvfb xdotool x11-utils imagemagick chromium chromium-driver >/dev/null; \
-		else echo "note: install xvfb, xdotool, imagemagick, chromium and chromium-driver (Debian) to run the GUI and browser tests"; fi; \
+		|| ! command -v chromium >/dev/null || ! command -v chromedriver >/dev/null || ! command -v roscore >/dev/null; then \
+		if [ "$$(id -u)" = 0 ]; then apt-get update -qq && apt-get install -y -qq xvfb xdotool x11-utils imagemagick chromium chromium-driver \
+			ros-core python3-rospy python3-geometry-msgs python3-sensor-msgs python3-std-msgs >/dev/null; \
+		else echo "note: install xvfb, xdotool, imagemagick, chromium, chromium-driver and ros-core python3-rospy python3-geometry-msgs python3-sensor-msgs python3-std-msgs (Debian) to run the GUI, browser and ROS tests"; fi; \
 	fi
 
 demo: venv

@@ -12,6 +12,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import torch  # noqa: E402
 
+from _ros_helpers import ros_master_fixture  # noqa: E402, F401  (the one `ros_master` fixture)
+
 torch.set_num_threads(1)
 
 

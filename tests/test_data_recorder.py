@@ -111,3 +111,22 @@ def test_misuse(tmp_path):
 def test_slug():
     assert scenario_slug("unseen/start2-obs011-goal0") == "unseen-start2-obs011-goal0"
     assert scenario_slug("") == "episode"
+
+
+def test_plans_of_different_horizons_are_cut_to_the_shortest(tmp_path):
+    """A real-time planner shortens its horizon when it runs late; the episode still saves,
+    each plan cut to the shortest horizon recorded (its first poses unchanged)."""
+    sc = scenario()
+    actions = np.zeros((4, 4))
+    states = simulate(sc, actions)
+    r = EpisodeRecorder(tmp_path)
+    r.start(sc, {"source": "robot"})
+    horizons = [90, None, 75, 90]
+    for t, h in enumerate(horizons):
+        plan = None if h is None else np.arange(h * 3, dtype=np.float64).reshape(h, 3) + t
+        r.record(states[t], actions[t], reward=0.0, f_int=0.0, plan=plan)
+    ep = load_episode(r.finish("timeout", states[-1]))
+    assert ep.plans is not None and ep.plans.shape == (4, 75, 3)
+    assert np.isnan(ep.plans[1]).all()
+    np.testing.assert_array_equal(ep.plans[3], np.arange(225).reshape(75, 3) + 3)
+    assert rec.common_plans([None, None]) is None

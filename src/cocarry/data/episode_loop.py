@@ -60,7 +60,7 @@ import numpy as np
 
 from cocarry.data.episode import Episode
 from cocarry.data.pacing import EXTERNAL, RealtimeClock, clock_kind, make_clock
-from cocarry.data.recorder import checked_meta
+from cocarry.data.recorder import checked_meta, common_plans
 from cocarry.partners.protocol import Partner, checked_action, observation
 from cocarry.sim import geometry
 from cocarry.sim.angles import TWO_PI
@@ -251,10 +251,9 @@ class EpisodeLoop:
         """The ended episode as an :class:`~cocarry.data.episode.Episode` (validated, not
         written). ``meta`` may hold ``source`` (default "synthetic"), ``participants``
         (default: each partner's ``name`` attribute or class name), ``seed`` and ``extra``;
-        the clock's records are added to ``extra`` (module docstring). Plans of different
-        lengths (a real-time planner shortens its horizon when it runs late) are cut to the
-        shortest, so every stored pose is one that was planned. ``RuntimeError`` while the
-        episode goes on."""
+        the clock's records are added to ``extra`` (module docstring). Plans are stored as
+        :func:`~cocarry.data.recorder.common_plans` leaves them (cut to the shortest horizon).
+        ``RuntimeError`` while the episode goes on."""
         meta = checked_meta(meta)
         sc = self.scenario
         if self.outcome is None or sc is None:
@@ -270,11 +269,6 @@ class EpisodeLoop:
         meta.setdefault("source", "synthetic")
         meta.setdefault("participants", (_name(self.robot), _name(self.human)))
         n = self.steps
-        plans = self._plans
-        lengths = {len(p) for p in plans if p is not None}
-        if len(lengths) > 1:
-            h = min(lengths)
-            plans = [None if p is None else p[:h] for p in plans]
         return Episode.from_rollout(
             sc,
             self._states[:n],
@@ -283,7 +277,7 @@ class EpisodeLoop:
             outcome=self.outcome,
             final_state=self._states[n],
             interaction_force=np.array(self._f_int),
-            plans=plans if any(p is not None for p in plans) else None,
+            plans=common_plans(self._plans),
             params=self.params,
             **meta,
         )

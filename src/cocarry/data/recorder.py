@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import os
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +33,16 @@ def checked_meta(meta: Mapping[str, Any] | None) -> dict[str, Any]:
     if unknown:
         raise ValueError(f"unknown episode meta key(s) {unknown}; allowed: {sorted(META_KEYS)}")
     return meta
+
+
+def common_plans(plans: Sequence[np.ndarray | None]) -> list[np.ndarray | None] | None:
+    """An episode's per-step plans ready to store: None when no step had one, else each plan
+    cut to the shortest horizon among them (a real-time planner shortens its horizon when it
+    runs late), so every stored pose is one that was planned."""
+    if all(p is None for p in plans):
+        return None
+    h = min(len(p) for p in plans if p is not None)
+    return [None if p is None else p[:h] for p in plans]
 
 
 def scenario_slug(name: str) -> str:
@@ -139,7 +149,7 @@ class EpisodeRecorder:
             outcome=outcome,
             final_state=np.asarray(final_state, dtype=np.float64),
             interaction_force=np.array(forces),
-            plans=list(plans) if any(p is not None for p in plans) else None,
+            plans=common_plans(plans),
             **self._meta,
         )
 
