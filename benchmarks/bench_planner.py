@@ -19,7 +19,18 @@ Targets on a quiet 2-core machine: cycle median <= 20 ms and p99 <= 25 ms at ski
 <= 10 ms at skip 3, ``act`` p99 <= 2 ms in every configuration. The
 machine may be shared: compare versions in one run, interleaved, over many repetitions.
 
-    python benchmarks/bench_planner.py [--json] [--only rrt|vrnn] [--frames N]
+copolicy: the joint co-policies as planners (cocarry.planners.copolicy), the shipped
+checkpoints (an untrained policy of the default size where one is missing: the cost does not
+depend on the weights; ``checkpoint`` says which). ``plan``: one planning cycle (inputs from
+the history, one sample, checks), p50 and p99 over ``--frames / 3`` cycles of a table sliding
+1 px per frame, for the diffusion policy at 1, 2, 4, 8 and 16 denoising steps, each cold
+(from noise) and warm-started (from the shifted previous plan: half the steps run), for
+``diffusion-h`` at its default steps and for BC. ``act``: the ``diffusion`` partner as it
+plays (planning on its worker thread), frames paced at 30 Hz, with the plans per second it
+delivered. Budget: one plan in at most 25 ms (p99) at 10 plans per second on 2 cores, and
+``act`` p99 <= 2 ms.
+
+    python benchmarks/bench_planner.py [--json] [--only rrt|vrnn|copolicy] [--frames N]
 """
 
 from __future__ import annotations
@@ -29,6 +40,7 @@ import json
 import os
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -186,10 +198,95 @@ def bench_vrnn(args: argparse.Namespace) -> dict:
     return out
 
 
+def _policy(kind: str):
+    """The shipped co-policy of ``kind`` and its file, or an untrained one of the default size
+    and "untrained" when the checkpoint is missing."""
+    import torch
+
+    from cocarry.models.checkpoint import CheckpointError
+    from cocarry.models.copolicy import ACTION_DIM, OBS_DIM, load_policy
+    from cocarry.models.policy_config import PolicyConfig
+
+    try:
+        policy = load_policy(kind)
+        return policy, str(policy.meta.get("checkpoint"))
+    except CheckpointError:
+        pass
+    torch.manual_seed(0)
+    config = PolicyConfig(model=kind)
+    norm = {
+        "obs_mean": np.zeros(OBS_DIM, np.float32),
+        "obs_std": np.ones(OBS_DIM, np.float32),
+        "act_min": -np.ones(ACTION_DIM, np.float32),
+        "act_max": np.ones(ACTION_DIM, np.float32),
+    }
+    if kind == "bc":
+        from cocarry.models.bc import BCPolicy, make_net
+
+        return BCPolicy(make_net(config), config, norm), "untrained"
+    from cocarry.models.diffusion import DiffusionPolicy
+    from cocarry.models.diffusion import make_net as make_denoiser
+
+    return DiffusionPolicy(make_denoiser(config), config, norm), "untrained"
+
+
+def bench_copolicy(args: argparse.Namespace) -> dict:
+    import torch
+
+    from cocarry.models.copolicy import FRAME_STEP
+    from cocarry.planners.copolicy import CoPolicyConfig, CoPolicyPlanner
+
+    scenario = get_map_set("train")[10]
+    budget_ms = 25.0
+
+    def plan_times(kind: str, policy, **options) -> list[float]:
+        """Wall time of each planning cycle of an offline planner driven along a slide."""
+        config = CoPolicyConfig(kind=kind, realtime=False, **options)
+        planner = CoPolicyPlanner("robot", np.random.default_rng(args.seed), config, policy)
+        _drive(planner, scenario, 30)  # warm-up: a full history
+        _drive(planner, scenario, args.frames)
+        return [ms / 1e3 for ms in planner.diagnostics.history_ms]
+
+    policies = {kind: _policy(kind) for kind in ("diffusion", "diffusion-h", "bc")}
+    out: dict[str, Any] = {
+        "torch_threads": torch.get_num_threads(),
+        "checkpoint": {kind: source for kind, (_, source) in policies.items()},
+    }
+    diffusion = policies["diffusion"][0]
+    for steps in (1, 2, 4, 8, 16):
+        for warm in (False, True):
+            times = plan_times("diffusion", diffusion, steps=steps, warm_start=warm)
+            out[f"diffusion.steps{steps}.{'warm' if warm else 'cold'}"] = {
+                **_ms(times),
+                "within_budget": bool(np.percentile(times, 99) * 1e3 <= budget_ms),
+            }
+    for kind in ("diffusion-h", "bc"):
+        times = plan_times(kind, policies[kind][0])
+        out[f"{kind}.default"] = {
+            **_ms(times),
+            "within_budget": bool(np.percentile(times, 99) * 1e3 <= budget_ms),
+        }
+    live = CoPolicyPlanner("robot", np.random.default_rng(args.seed), CoPolicyConfig(), diffusion)
+    acts = _drive(live, scenario, args.frames, paced=True)
+    stats = live.planning_stats()
+    live.close()
+    out["diffusion.act_partner"] = {
+        **_ms(acts),
+        "plans_per_s": stats["plans_per_s"],
+        "background_cycle_p50_ms": stats["cycle_ms_p50"],
+        "background_cycle_p99_ms": stats["cycle_ms_p99"],
+        "plan_age_p99_ms": stats["plan_age_ms_p99"],
+        "target_plans_per_s": 30 / FRAME_STEP,
+        "target_act_p99_ms": 2.0,
+    }
+    return out
+
+
 # One entry per planner; a new planner's benchmark is one more function and one more entry.
 SECTIONS: dict[str, Callable[[argparse.Namespace], dict]] = {
     "rrt": bench_rrt,
     "vrnn": bench_vrnn,
+    "copolicy": bench_copolicy,
 }
 
 
@@ -225,7 +322,8 @@ def main() -> None:
         for key, value in _flat(results[name]).items():
             if isinstance(value, dict):
                 value = ", ".join(
-                    f"{k} {v:.4f}" if v is not None else f"{k} -" for k, v in value.items()
+                    f"{k} {v:.4f}" if isinstance(v, float) else f"{k} {'-' if v is None else v}"
+                    for k, v in value.items()
                 )
             elif isinstance(value, float):
                 value = f"{value:,.4f}" if value < 1 else f"{value:,.0f}"

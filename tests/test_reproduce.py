@@ -7,6 +7,9 @@ import pytest
 
 from cocarry.ui.cli import main
 
+PLANNERS = ("Dec-RRT", "VRNN", "VRNN-paper", "Diffusion", "Diffusion-H", "BC")
+COPOLICIES = ("Diffusion", "Diffusion-H", "BC")
+
 
 @pytest.mark.slow
 def test_quick_reproduce_writes_a_complete_report_and_repeats_itself(tmp_path, capsys):
@@ -16,28 +19,44 @@ def test_quick_reproduce_writes_a_complete_report_and_repeats_itself(tmp_path, c
     assert set(metrics["table1_plans"]) == {
         f"{maps}/{source}"
         for maps in ("holdout", "unseen")
-        for source in ("Centralized RRT", "VRNN", "Centralized RRT (step 5)", "VRNN-paper")
+        for source in (
+            "Centralized RRT",
+            "VRNN",
+            "Centralized RRT (step 5)",
+            "VRNN-paper",
+            "Centralized RRT (step 3)",
+            *COPOLICIES,
+        )
     }
     # each VRNN is scored at its own model's frame step, beside an RRT at the same step
     assert metrics["table1_plans"]["unseen/VRNN-paper"]["frame_step"] == 5
     assert metrics["table1_plans"]["unseen/Centralized RRT (step 5)"]["frame_step"] == 5
+    # the co-policies at their policy step, beside an RRT at that step and the same starts
+    for source in ("Centralized RRT (step 3)", *COPOLICIES):
+        cell = metrics["table1_plans"][f"unseen/{source}"]
+        assert cell["frame_step"] == 3 and cell["n_samples"] == 2
+    assert (
+        metrics["table1_plans"]["unseen/Diffusion"]["starts"]
+        == metrics["table1_plans"]["unseen/Centralized RRT (step 3)"]["starts"]
+    )
     for cell in metrics["table1_plans"].values():
         assert (
             cell["l2"] > 0 and cell["fd_1e3"] >= 0 and set(cell["variance"]) == {"x", "y", "theta"}
         )
     cells = metrics["table3_task"]
-    # 2 map sets x 3 planners x 3 kinds of human partner (two simulated families, playback)
+    # 2 map sets x 6 planners x 3 kinds of human partner (two simulated families, playback)
     assert set(cells) == {
         f"{maps}/{planner}/{human}"
         for maps in ("holdout", "unseen")
-        for planner in ("Dec-RRT", "VRNN", "VRNN-paper")
+        for planner in PLANNERS
         for human in ("simulated", "paper-human", "playback")
     }
     assert metrics["planners"]["VRNN-paper"] == "vrnn-offline?model=paper"
+    assert metrics["planners"]["Diffusion-H"] == "diffusion-h-offline"
     for cell in cells.values():
         assert cell["episodes"] == 2 and 0 <= cell["success_rate"] <= 1
     assert set(metrics["table2_trajectories"]) == set(cells)
-    assert set(metrics["human_likeness"]) == {"VRNN", "VRNN-paper", "Dec-RRT"}
+    assert set(metrics["human_likeness"]) == set(PLANNERS)
     for s in metrics["human_likeness"].values():
         assert set(s["variants"]) == {"perceivable", "all"}
         for v in s["variants"].values():
@@ -69,7 +88,7 @@ def test_quick_reproduce_writes_a_complete_report_and_repeats_itself(tmp_path, c
         "success_time.png",
     ):
         assert (out / "figures" / fig).stat().st_size > 1000
-    assert len(list((out / "figures").glob("episode_*.gif"))) == 3  # one per planner
+    assert len(list((out / "figures").glob("episode_*.gif"))) == 6  # one per planner
     assert metrics["seed"] == 0 and metrics["versions"]["cocarry"]
 
     # the motion judge: demonstrations of both test splits, the reference, and each planner
@@ -80,16 +99,14 @@ def test_quick_reproduce_writes_a_complete_report_and_repeats_itself(tmp_path, c
         "human-human/holdout",
         "human-human/unseen",
         "human-human",
-        "VRNN",
-        "VRNN-paper",
-        "Dec-RRT",
+        *PLANNERS,
     }
     assert groups["human-human"]["values"] == (
         groups["human-human/holdout"]["values"] + groups["human-human/unseen"]["values"]
     )
     lo, hi = judge["reference_range"]["5-95"]
     assert 0 < lo <= groups["human-human"]["median"] <= hi
-    for name in ("VRNN", "VRNN-paper", "Dec-RRT"):
+    for name in PLANNERS:
         g = groups[name]
         assert g["n"] + g["n_unscored"] == 4  # 2 runs per cell x 2 map sets, sim-human
         if g["n"]:

@@ -19,7 +19,10 @@ start, so a turn through theta = 0 is not a jump of 2 pi.
 A plan source is anything with a ``name``, a ``frame_step`` (simulator frames between its
 plan poses), a ``history_frames`` (how much past it wants) and
 ``plans(history, scenario, n, horizon, rng) -> (n, horizon, 3)`` -- the VRNN
-(:class:`VRNNPlans`) and later the RRT baseline.
+(:class:`VRNNPlans`), the RRT baseline (:class:`RRTPlans`) and the joint co-policies
+(:class:`CoPolicyPlans`). ``history`` holds the poses (M, 3) up to the start; a source with a
+true ``wants_actions`` gets :func:`history_rows` instead (M, 10): each state and the joint
+action that led to it.
 """
 
 from __future__ import annotations
@@ -42,7 +45,11 @@ from cocarry.eval.metrics import (
     temporal_variance,
     unwrap_headings,
 )
+from cocarry.models.copolicy import EXECUTED, FRAME_STEP, OBS_STEPS, JointPolicy
 from cocarry.models.motion import MotionModel
+from cocarry.planners.copolicy import policy_inputs, shifted_plan
+from cocarry.sim.batch import BatchSim
+from cocarry.sim.geometry import as_packed
 from cocarry.sim.scenario import Scenario
 
 
@@ -90,6 +97,12 @@ class PlanEvaluation:
     panels: list[FuturesPanel] = field(default_factory=list)
 
 
+def history_rows(ep: Episode) -> np.ndarray:
+    """(T + 1, 10): each state of ``ep`` [x, y, theta, vx, vy, omega] and the joint action
+    [robot fx, fy, human fx, fy] applied in the frame before it (zeros for the first)."""
+    return np.hstack([ep.all_states, np.vstack([np.zeros((1, 4)), ep.actions])])
+
+
 def start_frames(n_frames: int, history: int, horizon: int, every: int) -> list[int]:
     """Start frames t with ``history`` frames before and ``horizon`` after (poses 0..n-1)."""
     return list(range(history, n_frames - horizon, every))
@@ -124,10 +137,11 @@ def evaluate_plans(
     shown: set[str] = set()
     for i, ep in enumerate(episodes):
         poses = ep.poses
+        rows = history_rows(ep) if getattr(source, "wants_actions", False) else poses
         starts = start_frames(len(poses), source.history_frames, horizon_frames, start_every)
         ep_l2, hists, futs = [], [], []
         for t in starts:
-            history = poses[max(0, t - source.history_frames) : t + 1]
+            history = rows[max(0, t - source.history_frames) : t + 1]
             futures = np.asarray(
                 source.plans(history, ep.scenario, n_samples, horizon, rng), dtype=np.float64
             )
@@ -141,7 +155,7 @@ def evaluate_plans(
             ep_l2.append(l2_distance(futures, truth))
             all_futures.append(futures)
             all_truths.append(truth)
-            hists.append(history)
+            hists.append(history[:, :3])
             futs.append(futures)
         label = names[i] if names is not None else ep.scenario_name
         per_episode.append(
@@ -231,3 +245,82 @@ class RRTPlans:
         return rrt_plans(history, scenario, n, horizon * k, rng, max_checks=self.max_checks)[
             :, k - 1 :: k
         ]
+
+
+class CoPolicyPlans:
+    """A joint co-policy (:mod:`cocarry.models.copolicy`) as a plan source: from each start it
+    holds both ends and carries the table in closed loop through the simulator
+    (:class:`~cocarry.sim.batch.BatchSim`, obstacles not stopping it) for the horizon, a
+    fresh plan every ``FRAME_STEP`` frames whose "now" row is applied for those frames, as the
+    planner does (:mod:`cocarry.planners.copolicy`, warm-started from the shifted previous
+    plan unless ``warm_start`` is false; ``steps`` denoising steps, default the checkpoint's),
+    ``n`` samples; poses at every policy step, so ``frame_step`` is ``FRAME_STEP``. Before the
+    start the policy sees the demonstration's states and (``diffusion-h``) its human forces
+    (``wants_actions``), after it its own. Give it the VRNN's ``history_frames`` to start at
+    the same frames as the VRNN and its RRT."""
+
+    wants_actions = True
+
+    def __init__(
+        self,
+        policy: JointPolicy,
+        name: str,
+        history_frames: int = 30,
+        steps: int | None = None,
+        warm_start: bool = True,
+    ) -> None:
+        self.policy = policy
+        self.name = name
+        self.frame_step = FRAME_STEP
+        self.history_frames = max(int(history_frames), OBS_STEPS * FRAME_STEP)
+        self.options: dict[str, Any] = {} if policy.kind == "bc" else {"steps": steps}
+        self.warm_start = warm_start and policy.kind != "bc"
+
+    def plans(
+        self,
+        history: np.ndarray,
+        scenario: Scenario,
+        n: int,
+        horizon: int,
+        rng: np.random.Generator,
+    ) -> np.ndarray:
+        """(n, horizon, 3) poses after each of ``horizon`` policy steps from the last state of
+        ``history`` (:func:`history_rows`). Sampling runs on one torch thread: one plan at a
+        time gains nothing from more, and on a busy machine their waiting costs many times
+        the plan (the setting is restored afterwards)."""
+        import torch
+
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            return self._closed_loop(
+                np.asarray(history, dtype=np.float64), scenario, n, horizon, rng
+            )
+        finally:
+            torch.set_num_threads(threads)
+
+    def _closed_loop(
+        self, rows: np.ndarray, scenario: Scenario, n: int, horizon: int, rng: np.random.Generator
+    ) -> np.ndarray:
+        states = [list(rows[:, :6]) for _ in range(n)]
+        human = [list(rows[1:, 8:10]) for _ in range(n)]
+        sim = BatchSim(as_packed(scenario), n)
+        scene_of = np.zeros(n, dtype=np.int64)
+        state = np.repeat(rows[-1:, :6], n, axis=0)
+        plans: list[np.ndarray | None] = [None] * n
+        out = np.empty((n, horizon, 3))
+        for k in range(horizon):
+            joint = np.empty((n, 4))
+            for i in range(n):
+                obs, h = policy_inputs(states[i], human[i], scenario)
+                prev = plans[i]
+                warm = shifted_plan(prev, 1) if self.warm_start and prev is not None else None
+                plans[i] = plan = self.policy.sample(obs, h, rng, warm_start=warm, **self.options)
+                joint[i] = np.clip(plan[EXECUTED], -1.0, 1.0)
+            for _ in range(FRAME_STEP):
+                state = sim.advance(state, joint, scene_of).state.copy()
+                for i in range(n):
+                    states[i].append(state[i])
+                    human[i].append(joint[i, 2:])
+            out[:, k] = state[:, :3]
+        return out

@@ -47,7 +47,15 @@ PAPER_TRAJECTORIES = {
     "ground truth": {"x": 1218.11, "y": 221.55, "theta": 1.92},
 }
 PAPER_TURING = {"VRNN": 45.0, "Dec-RRT": 22.0}
-COLORS = {"VRNN": "tab:blue", "VRNN-paper": "tab:cyan", "Dec-RRT": "tab:red"}
+CO_POLICIES = ("Diffusion", "Diffusion-H", "BC")  # report labels of the joint co-policies
+COLORS = {
+    "VRNN": "tab:blue",
+    "VRNN-paper": "tab:cyan",
+    "Dec-RRT": "tab:red",
+    "Diffusion": "tab:green",
+    "Diffusion-H": "tab:olive",
+    "BC": "tab:purple",
+}
 
 
 def paper_row(planner: str) -> str:
@@ -64,6 +72,12 @@ def _f(value: Any, digits: int = 2) -> str:
     return "n/a" if value is None else f"{value:.{digits}f}"
 
 
+def _vs(value: str, paper: Any) -> str:
+    """``value`` with the paper's number in parentheses, or alone for a planner the paper did
+    not measure (``paper`` None)."""
+    return value if paper is None else f"{value} ({paper})"
+
+
 def _table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
@@ -74,17 +88,17 @@ def _table1(metrics: dict) -> str:
     rows = []
     for key, s in metrics["table1_plans"].items():
         maps, planner = key.split("/")
-        p = PAPER_TABLE1[paper_row(planner)]
+        p = PAPER_TABLE1.get(paper_row(planner), {})
         v = s["variance"]
         rows.append(
             [
                 maps,
                 planner,
-                f"{_f(s['l2'])} ({p['l2']})",
-                f"{_f(s['fd_1e3'])} ({p['fd']})",
-                f"{_f(v['x'])} ({p['x']})",
-                f"{_f(v['y'])} ({p['y']})",
-                f"{_f(v['theta'])} ({p['theta']})",
+                _vs(_f(s["l2"]), p.get("l2")),
+                _vs(_f(s["fd_1e3"]), p.get("fd")),
+                _vs(_f(v["x"]), p.get("x")),
+                _vs(_f(v["y"]), p.get("y")),
+                _vs(_f(v["theta"]), p.get("theta")),
             ]
         )
     return _table(
@@ -101,11 +115,29 @@ def _table1(metrics: dict) -> str:
     )
 
 
+def _policy_step(metrics: dict) -> str:
+    """The co-policies' frame step in Table I (from their cells), or "n/a"."""
+    steps = {
+        s["frame_step"]
+        for key, s in metrics["table1_plans"].items()
+        if key.split("/")[1] in CO_POLICIES
+    }
+    return ", ".join(str(k) for k in sorted(steps)) or "n/a"
+
+
+def _copolicy_sizes(metrics: dict) -> str:
+    st = metrics["settings"]
+    return (
+        f"{st['copolicy_plan_samples']} samples and a start every {st['copolicy_start_every']} "
+        f"frames, against {st['plan_samples']} and {st['plan_start_every']} for the others"
+    )
+
+
 def _table3(metrics: dict) -> str:
     rows = []
     for key, s in metrics["table3_task"].items():
         maps, planner, human = key.split("/")
-        p = PAPER_TASK[(maps, paper_row(planner))]
+        p = PAPER_TASK.get((maps, paper_row(planner)))
         t = (
             "n/a"
             if s["completion_time_mean_s"] is None
@@ -118,8 +150,8 @@ def _table3(metrics: dict) -> str:
                 planner,
                 human,
                 str(s["episodes"]),
-                f"{100 * s['success_rate']:.2f} % ({p[0]:.2f} %)",
-                f"{t} ({p[1]} +/- {p[2]})",
+                _vs(f"{100 * s['success_rate']:.2f} %", p and f"{p[0]:.2f} %"),
+                _vs(t, p and f"{p[1]} +/- {p[2]}"),
                 f"{out['obstacle']}/{out['wall']}/{out['timeout']}",
                 _f(s["interaction_force_mean_abs"]["mean"], 0),
                 _f(s["fluency"].get("concurrent")),
@@ -145,20 +177,20 @@ def _table2(metrics: dict) -> str:
     rows, truth_var = [], None
     for key, s in metrics["table2_trajectories"].items():
         maps, planner, human = key.split("/")
-        p = PAPER_TRAJECTORIES[paper_row(planner)]
+        p = PAPER_TRAJECTORIES.get(paper_row(planner), {})
         fd, v = s["fd_1e3_per_dim"], s["variance"]
         rows.append(
             [
                 maps,
                 planner,
                 human,
-                f"{_f(s['l2'])} ({p['l2']})",
-                f"{_f(fd['x'])} ({p['fd_x']})",
-                f"{_f(fd['y'])} ({p['fd_y']})",
-                f"{_f(fd['theta'])} ({p['fd_theta']})",
-                f"{_f(v['x'])} ({p['x']})",
-                f"{_f(v['y'])} ({p['y']})",
-                f"{_f(v['theta'])} ({p['theta']})",
+                _vs(_f(s["l2"]), p.get("l2")),
+                _vs(_f(fd["x"]), p.get("fd_x")),
+                _vs(_f(fd["y"]), p.get("fd_y")),
+                _vs(_f(fd["theta"]), p.get("fd_theta")),
+                _vs(_f(v["x"]), p.get("x")),
+                _vs(_f(v["y"]), p.get("y")),
+                _vs(_f(v["theta"]), p.get("theta")),
             ]
         )
         if maps == "unseen":
@@ -199,6 +231,7 @@ def _table2(metrics: dict) -> str:
 def _turing(metrics: dict) -> str:
     rows = []
     for planner, s in metrics["human_likeness"].items():
+        paper = PAPER_TURING.get(paper_row(planner))
         for variant, v in s["variants"].items():
             rows.append(
                 [
@@ -207,7 +240,7 @@ def _turing(metrics: dict) -> str:
                     f"{v['auc']:.3f}",
                     f"{100 * v['judged_human_share']:.1f} %",
                     f"{100 * v['human_human_recall']:.1f} %",
-                    f"{PAPER_TURING.get(paper_row(planner), float('nan')):.0f} %",
+                    "-" if paper is None else f"{paper:.0f} %",
                     str(s["n_robot"]),
                     str(s["n_human_human"]),
                 ]
@@ -408,8 +441,10 @@ def forces_figure(cells: list[dict], path: Path, examples: int = 3) -> None:
 
 
 def _paper_task(key: str) -> tuple[float, float, float]:
+    """The paper's (success %, time, time sd) of a Table III cell; NaN (no bar) for a planner
+    the paper did not measure."""
     maps, planner = key.split("/")[:2]
-    return PAPER_TASK[(maps, paper_row(planner))]
+    return PAPER_TASK.get((maps, paper_row(planner)), (np.nan, np.nan, np.nan))
 
 
 def task_figure(metrics: dict, path: Path) -> None:
@@ -507,9 +542,18 @@ Dataset: `{ds["dir"]}` {ds["counts"]}; the simulated dyads' own success rate whi
 here they are cocarry's simulated people (`cocarry.partners.person`), and the human-human
 demonstrations are synthetic. The human-in-the-loop partners are strangers drawn from the same
 population, never one of the training pairs. Paper numbers are in parentheses. The Turing test is
-replaced by a classifier's held-out judgement.
+replaced by a classifier's held-out judgement. `Diffusion`, `Diffusion-H` and `BC` are not the
+paper's: they are the Diffusion Co-Policy (Ng, Liu and Kennedy, 2023), its form that also sees
+the human's forces, and its behaviour-cloning baseline, trained on the same synthetic
+demonstrations (`cocarry.models.copolicy`); their rows have no paper numbers.
 
 ## Table I: plans against ground truth (no human in the loop)
+
+The co-policies predict both ends' forces, not poses. Their plans are the poses of the table
+when the policy carries it alone, in closed loop through the simulator, from each start (a fresh
+plan every policy step of {_policy_step(metrics)} frames, its first action applied), scored at
+that step beside a centralized RRT at the same step, over fewer samples and start times
+({_copolicy_sizes(metrics)}).
 
 {_table1(metrics)}
 
@@ -526,9 +570,12 @@ demonstrations differ in length); L2 is summed over those moments.
 
 ## Table III: task success with a human partner
 
-Planners on the offline clock (`vrnn-offline`, `rrt-offline` with validity-check caps: each
-action waited for, so the numbers are reproducible). What a person playing meets is the
-real-time clock: `benchmarks/bench_realtime.py` measures it, under load.
+Planners on the offline clock (`vrnn-offline`, `rrt-offline` with validity-check caps, and the
+co-policies' `diffusion-offline`, `diffusion-h-offline`, `bc-offline`: each action waited for,
+so the numbers are reproducible). What a person playing meets is the
+real-time clock: `benchmarks/bench_realtime.py` measures it, under load. The co-policies plan
+10 times a second, so their cells hold only the first
+{metrics["settings"]["copolicy_episodes_per_cell"]} scenarios of the others'.
 
 {_table3(metrics)}
 
@@ -560,8 +607,8 @@ planner uses): per trajectory, the mean over its windows (one at every frame, 24
 frames) of the deterministic pass's squared error on dx, dy, d cos and d sin, summed over the
 steps and divided by the 8 features (the motion part of the authors' reconstruction loss; the
 goal and obstacle terms, which measure route geometry, left out). Lower is closer to how real
-pairs moved. Human-human: the demonstrations of the test splits; VRNN and Dec-RRT: their
-Table III runs with simulated people on the same scenarios. The verdict: a group is within the
+pairs moved. Human-human: the demonstrations of the test splits; each planner: its Table III
+runs with simulated people on the same scenarios. The verdict: a group is within the
 human-human spread when its median lies inside the demonstrations' 5-95 % range (a small group
 of people's own trajectories seldom misses it by chance); the stricter IQR check is beside it.
 

@@ -8,10 +8,13 @@ Steps (each timed, each writing JSON under ``OUT``):
    minutes on 2 cores),
 3. Table I: plans against ground truth (no human in the loop), centralized RRT vs VRNN (the
    shipped model, and the paper's own model as ``VRNN-paper``, each beside an RRT scored at
-   its frame step), on the ``test_holdout`` and ``unseen_map`` splits
-   (:mod:`cocarry.eval.plans`),
+   its frame step) vs the joint co-policies (``Diffusion``, ``Diffusion-H`` and ``BC``, the
+   shipped checkpoints of :mod:`cocarry.models.copolicy`, rolled in closed loop and scored at
+   their policy step beside an RRT at that step), on the ``test_holdout`` and ``unseen_map``
+   splits (:mod:`cocarry.eval.plans`),
 4. Table III: success rate and time to completion with a human partner, Dec-RRT vs VRNN vs
-   VRNN-paper, on the holdout and unseen demonstrations' scenarios, with two families of
+   VRNN-paper vs the co-policies (``diffusion-offline``, ``diffusion-h-offline``,
+   ``bc-offline``), on the holdout and unseen demonstrations' scenarios, with two families of
    simulated people (``sim-human``: strangers, never in the training pairs; ``paper-human``:
    intent from the paper's model of real people) and with data playback of the
    demonstrators' human-side actions,
@@ -25,9 +28,9 @@ Steps (each timed, each writing JSON under ``OUT``):
 then ``report.md`` with figures and GIFs (:mod:`cocarry.eval.report`) and ``metrics.json``.
 
 Reproducibility: every random choice flows from ``--seed``. The planners run in their
-deterministic modes (``vrnn-offline``; Dec-RRT with validity-check caps instead of wall-clock
-budgets, a cap of about one 30 Hz frame of search per replan), so two runs with the same seed
-give the same numbers on any machine.
+deterministic modes (``vrnn-offline``, the co-policies' ``-offline`` forms; Dec-RRT with
+validity-check caps instead of wall-clock budgets, a cap of about one 30 Hz frame of search per
+replan), so two runs with the same seed give the same numbers on any machine.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ import platform
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -68,7 +71,13 @@ PLANNERS = {
     "VRNN": "vrnn-offline",
     # the paper's own model, trained on real people (`model=paper`, cocarry.models.paper)
     "VRNN-paper": "vrnn-offline?model=paper",
+    # the joint co-policies (cocarry.planners.copolicy), their shipped checkpoints
+    "Diffusion": "diffusion-offline",
+    "Diffusion-H": "diffusion-h-offline",
+    "BC": "bc-offline",
 }
+# Table I's co-policy sources: report label -> checkpoint (cocarry.models.copolicy.load_policy).
+COPOLICIES = {"Diffusion": "diffusion", "Diffusion-H": "diffusion-h", "BC": "bc"}
 # Report label of a human partner -> its spec (None: playback of each scenario's demonstration).
 # Two families of simulated people, so no number rests on one: cocarry's own (`sim-human`) and
 # one whose intent comes from the paper's model of real people (`paper-human`).
@@ -92,6 +101,11 @@ class Settings:
     episodes_per_cell: int = 10
     plan_samples: int = 16
     plan_start_every: int = 60
+    # Table I for the co-policies (and their RRT): a closed loop samples one plan per sample
+    # and policy step (30 per start), so fewer samples and starts keep it within minutes
+    copolicy_plan_samples: int = 4
+    copolicy_start_every: int = 300
+    copolicy_episodes_per_cell: int = 5  # Table III: their episodes take 10 plans per second
     train_epochs: int | None = None
 
     @classmethod
@@ -102,6 +116,9 @@ class Settings:
                 "episodes_per_cell": 2,
                 "plan_samples": 4,
                 "plan_start_every": 150,
+                "copolicy_plan_samples": 2,
+                "copolicy_start_every": 600,
+                "copolicy_episodes_per_cell": 2,
                 "train_epochs": 2,
                 **given,
             }
@@ -137,28 +154,40 @@ def _model_spec(model: str | None, planners: dict[str, str]) -> dict[str, str]:
 def _plan_tables(
     data: Path, model: MotionModel, paper: MotionModel, settings: Settings, timer: Timer
 ) -> tuple[dict[str, dict[str, Any]], list[FuturesPanel]]:
-    from cocarry.eval.plans import RRTPlans, VRNNPlans, evaluate_plans
+    from cocarry.eval.plans import CoPolicyPlans, RRTPlans, VRNNPlans, evaluate_plans
+    from cocarry.models.copolicy import FRAME_STEP, load_policy
 
     tables: dict[str, dict[str, Any]] = {}
     panels: list[FuturesPanel] = []
     # Each VRNN beside a centralized RRT that starts at the same frames and is scored at the
-    # same frame step (L2 sums over the plan's steps, so only equal steps compare).
-    sources: dict[str, PlanSource] = {}
+    # same frame step (L2 sums over the plan's steps, so only equal steps compare); the
+    # co-policies likewise beside one RRT at their policy step. name -> (source, samples, every)
+    sources: dict[str, tuple[PlanSource, int, int]] = {}
+    dense = (settings.plan_samples, settings.plan_start_every)
     for name, m in (("", model), ("-paper", paper)):
         rrt = "Centralized RRT" + (f" (step {m.frame_skip})" if name else "")
         history = m.history_steps * m.frame_skip
-        sources[rrt] = RRTPlans(history_frames=history, frame_step=m.frame_skip)
-        sources["VRNN" + name] = VRNNPlans(m, name="vrnn" + name)
+        sources[rrt] = (RRTPlans(history_frames=history, frame_step=m.frame_skip), *dense)
+        sources["VRNN" + name] = (VRNNPlans(m, name="vrnn" + name), *dense)
+    sparse = (settings.copolicy_plan_samples, settings.copolicy_start_every)
+    history = model.history_steps * model.frame_skip  # the VRNN's: the same start frames
+    sources[f"Centralized RRT (step {FRAME_STEP})"] = (
+        RRTPlans(history_frames=history, frame_step=FRAME_STEP),
+        *sparse,
+    )
+    for label, kind in COPOLICIES.items():
+        policy = load_policy(kind)
+        sources[label] = (CoPolicyPlans(policy, kind, history_frames=history), *sparse)
     for short, split in SPLITS.items():
         episodes = load_split(data, split)
-        for name, source in sources.items():
+        for name, (source, samples, every) in sources.items():
             with timer.part(f"table1/{short}/{name}"):
                 result = evaluate_plans(
                     source,
                     episodes,
-                    n_samples=settings.plan_samples,
+                    n_samples=samples,
                     horizon_frames=90,
-                    start_every=settings.plan_start_every,
+                    start_every=every,
                     seed=settings.seed,
                     figure_maps=2,
                 )
@@ -172,32 +201,48 @@ def _plan_tables(
 def _teams(
     data: Path, out: Path, planners: dict[str, str], settings: Settings, timer: Timer
 ) -> dict[str, Any]:
-    """Every Table III cell as one sweep of tasks (cached per episode under OUT/teams)."""
+    """Every Table III cell as tasks (cached per episode under OUT/teams), in two timed sweeps:
+    the paper's planners, then the co-policies on the first ``copolicy_episodes_per_cell`` of
+    the same scenarios. Task indices (which seed each episode) number the paper's planners'
+    cells first, split by split, then the co-policies', so adding a planner leaves the others'
+    episodes as they were."""
     cells: list[dict[str, Any]] = []
-    tasks: list[Task] = []
-    for short, split in SPLITS.items():
+    by_split = {
+        short: resolve_scenarios(f"data:{short}", settings.episodes_per_cell, settings.seed, data)
         # data:LABEL, not the bare label: a bare `unseen` is the built-in map set, without
         # ground truth
-        scenarios, files = resolve_scenarios(
-            f"data:{short}", settings.episodes_per_cell, settings.seed, data
-        )
+        for short in SPLITS
+    }
+    first = {False: 0, True: 0}
+    for short, split in SPLITS.items():
+        scenarios, files = by_split[short]
         for planner, spec in planners.items():
+            co = planner in COPOLICIES
+            n = min(settings.copolicy_episodes_per_cell, len(scenarios)) if co else len(scenarios)
             for human, partner in HUMANS.items():
                 human_spec = partner or f"data:{data}/{split}"
                 cell_tasks = tasks_for(
-                    scenarios,
+                    scenarios[:n],
                     spec,
                     human_spec,
                     settings.seed,
-                    ground_truth=files,
-                    first_index=len(tasks),
+                    ground_truth=files[:n],
+                    first_index=first[co],
                 )
                 cells.append(
                     {"maps": short, "planner": planner, "human": human, "tasks": cell_tasks}
                 )
-                tasks += cell_tasks
-    with timer.part("table2/episodes"):
-        results = run_sweep(tasks, out / "teams", workers=settings.workers)
+                first[co] += len(cell_tasks)
+    for cell in cells:  # the co-policies' indices come after all of the others'
+        if cell["planner"] in COPOLICIES:
+            cell["tasks"] = [replace(t, index=t.index + first[False]) for t in cell["tasks"]]
+    tasks: dict[bool, list[Task]] = {False: [], True: []}  # is a co-policy -> its tasks
+    for cell in cells:
+        tasks[cell["planner"] in COPOLICIES] += cell["tasks"]
+    results = []
+    for label, part in (("", False), (" (co-policies)", True)):
+        with timer.part(f"table2/episodes{label}"):
+            results += run_sweep(tasks[part], out / "teams", workers=settings.workers)
     by_index = {r["task"]["index"]: r for r in results}
     for cell in cells:
         cell["results"] = [by_index[t.index] for t in cell.pop("tasks")]

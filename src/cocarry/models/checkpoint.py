@@ -97,6 +97,18 @@ def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
     return obj
 
 
+def read_training_state(path: Path, fmt: str, version: int) -> dict[str, Any]:
+    """A training run's ``last.pt`` for ``resume`` (weights-only, :func:`read_checkpoint`):
+    ``FileNotFoundError`` when there is none, ``ValueError`` when it is not of format ``fmt``
+    at ``version``."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: nothing to resume (no training checkpoint)")
+    saved = read_checkpoint(path)
+    if saved.get("format") != fmt or saved.get("format_version") != version:
+        raise ValueError(f"{path}: not a {fmt} v{version} training checkpoint")
+    return saved
+
+
 def _model_part(obj: Mapping[str, Any], where: str) -> Mapping[str, Any]:
     if "model" in obj and isinstance(obj["model"], Mapping):  # a training checkpoint
         obj = obj["model"]

@@ -66,7 +66,7 @@ from cocarry.models.checkpoint import (
     BEST,
     LAST,
     model_payload,
-    read_checkpoint,
+    read_training_state,
     save_model,
     save_torch,
 )
@@ -377,16 +377,7 @@ def train(
     overrides = dict(overrides or {})
     saved: dict[str, Any] | None = None
     if resume:
-        if not state_file.is_file():
-            raise FileNotFoundError(f"{state_file}: nothing to resume (no training checkpoint)")
-        saved = read_checkpoint(state_file)
-        if (
-            saved.get("format") != TRAIN_FORMAT
-            or saved.get("format_version") != TRAIN_FORMAT_VERSION
-        ):
-            raise ValueError(
-                f"{state_file}: not a {TRAIN_FORMAT} v{TRAIN_FORMAT_VERSION} training checkpoint"
-            )
+        saved = read_training_state(state_file, TRAIN_FORMAT, TRAIN_FORMAT_VERSION)
         stored = TrainConfig.from_dict(saved["train_config"], where=f"{state_file}: train_config")
         asked, have = (config or stored).with_overrides(**overrides).to_dict(), stored.to_dict()
         diff = [f"{k}={asked[k]!r} (run has {have[k]!r})" for k in have if asked[k] != have[k]]

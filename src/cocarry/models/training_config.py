@@ -13,14 +13,13 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from cocarry.io.userfiles import load_yaml_file
 from cocarry.models import features as feat
+from cocarry.models.config_fields import check_ints, check_ranges, known_values, opt, yaml_lines
 from cocarry.models.vrnn import VRNNConfig
 
 MODEL_HELP = {
@@ -38,53 +37,47 @@ MODEL_HELP = {
 }
 
 
-def _opt(default: Any, help: str) -> Any:
-    return field(default=default, metadata={"help": help})
-
-
 @dataclass(frozen=True)
 class TrainConfig:
     """Everything a training run depends on besides the data (see ``--print-config``)."""
 
     model: VRNNConfig = VRNNConfig()
-    stride: int = _opt(30, "frames between the starts of consecutive training windows")
-    min_steps: int = _opt(
+    stride: int = opt(30, "frames between the starts of consecutive training windows")
+    min_steps: int = opt(
         31, "episodes with fewer model steps are dropped (counted); shorter than T are padded"
     )
-    val_fraction: float = _opt(
-        0.2, "validation share cut from train when the data has no val split"
-    )
-    recon_weight: float = _opt(
+    val_fraction: float = opt(0.2, "validation share cut from train when the data has no val split")
+    recon_weight: float = opt(
         10.0,
         "weight of the squared error against the KL: 1 / (2 sigma^2) of the "
         "Gaussian decoder the ELBO assumes (standardised units)",
     )
-    epochs: int = _opt(200, "maximum epochs")
-    batch_size: int = _opt(64, "windows per batch")
-    shards: int = _opt(
+    epochs: int = opt(200, "maximum epochs")
+    batch_size: int = opt(64, "windows per batch")
+    shards: int = opt(
         2,
         "parts of each batch whose gradients are computed in parallel threads, one per "
         "core, and summed (changes results only by float summation order)",
     )
-    lr: float = _opt(8e-4, "Adam learning rate")
-    lr_schedule: str = _opt(
+    lr: float = opt(8e-4, "Adam learning rate")
+    lr_schedule: str = opt(
         "plateau",
         "'plateau': reduce on validation plateaus (the paper); 'cosine': "
         "decay to lr_floor * lr along a cosine over the whole run, per batch",
     )
-    lr_floor: float = _opt(0.02, "the cosine schedule's final learning rate, as a fraction of lr")
-    plateau_factor: float = _opt(0.7, "learning-rate factor when validation loss plateaus")
-    plateau_patience: int = _opt(5, "epochs without improvement before the learning rate drops")
-    early_stop_patience: int = _opt(20, "epochs without improvement before training stops")
-    min_delta: float = _opt(1e-4, "smallest validation-loss decrease that counts as improvement")
-    grad_clip: float = _opt(1.0, "gradient norm clipping threshold")
-    beta_cycles: int = _opt(4, "cycles of the linear KL-weight (beta) schedule over the run")
-    beta_ramp: float = _opt(0.5, "fraction of each cycle over which beta rises from 0 to 1")
-    seed: int = _opt(0, "seed of weights, batch order and noise")
-    val_windows: int = _opt(64, "validation windows used for the sampled-futures error")
-    val_samples: int = _opt(8, "futures sampled per validation window")
-    figure_every: int = _opt(5, "epochs between sampled-futures figures in TensorBoard (0: never)")
-    log_every: int = _opt(10, "batches between TensorBoard scalar points")
+    lr_floor: float = opt(0.02, "the cosine schedule's final learning rate, as a fraction of lr")
+    plateau_factor: float = opt(0.7, "learning-rate factor when validation loss plateaus")
+    plateau_patience: int = opt(5, "epochs without improvement before the learning rate drops")
+    early_stop_patience: int = opt(20, "epochs without improvement before training stops")
+    min_delta: float = opt(1e-4, "smallest validation-loss decrease that counts as improvement")
+    grad_clip: float = opt(1.0, "gradient norm clipping threshold")
+    beta_cycles: int = opt(4, "cycles of the linear KL-weight (beta) schedule over the run")
+    beta_ramp: float = opt(0.5, "fraction of each cycle over which beta rises from 0 to 1")
+    seed: int = opt(0, "seed of weights, batch order and noise")
+    val_windows: int = opt(64, "validation windows used for the sampled-futures error")
+    val_samples: int = opt(8, "futures sampled per validation window")
+    figure_every: int = opt(5, "epochs between sampled-futures figures in TensorBoard (0: never)")
+    log_every: int = opt(10, "batches between TensorBoard scalar points")
 
     def __post_init__(self) -> None:
         positive = (
@@ -100,40 +93,25 @@ class TrainConfig:
             "val_samples",
             "log_every",
         )
-        for name in positive:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"config {name!r} must be a positive integer, got {value!r}")
+        check_ints(self, positive, 1)
         if self.lr_schedule not in ("plateau", "cosine"):
             raise ValueError(
                 f"config 'lr_schedule' must be 'plateau' or 'cosine', got {self.lr_schedule!r}"
             )
-        for name in ("figure_every", "seed"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 0:
-                raise ValueError(f"config {name!r} must be a non-negative integer, got {value!r}")
-        for name, lo, hi, lo_ok, hi_ok in (
-            ("lr", 0, math.inf, False, False),
-            ("grad_clip", 0, math.inf, False, False),
-            ("recon_weight", 0, math.inf, False, False),
-            ("plateau_factor", 0, 1, False, False),
-            ("beta_ramp", 0, 1, False, True),
-            ("lr_floor", 0, 1, False, True),
-            ("min_delta", 0, math.inf, True, False),
-            ("val_fraction", 0, 1, True, False),
-        ):
-            value = getattr(self, name)
-            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-            ok = (
-                ok
-                and (lo <= value if lo_ok else lo < value)
-                and (value <= hi if hi_ok else value < hi)
-            )
-            if not ok:
-                raise ValueError(
-                    f"config {name!r} must be a number in {'[' if lo_ok else '('}{lo}, {hi}"
-                    f"{']' if hi_ok else ')'}, got {value!r}"
-                )
+        check_ints(self, ("figure_every", "seed"), 0)
+        check_ranges(
+            self,
+            (
+                ("lr", 0, math.inf, False, False),
+                ("grad_clip", 0, math.inf, False, False),
+                ("recon_weight", 0, math.inf, False, False),
+                ("plateau_factor", 0, 1, False, False),
+                ("beta_ramp", 0, 1, False, True),
+                ("lr_floor", 0, 1, False, True),
+                ("min_delta", 0, math.inf, True, False),
+                ("val_fraction", 0, 1, True, False),
+            ),
+        )
         if (self.model.x_dim, self.model.y_dim) != (feat.N_FEATURES, feat.N_TARGETS):
             raise ValueError(
                 f"config model x_dim/y_dim must be {feat.N_FEATURES}/{feat.N_TARGETS} (the "
@@ -147,26 +125,12 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], where: str = "config") -> TrainConfig:
-        if not isinstance(data, Mapping):
-            raise ValueError(f"{where}: must be a mapping, got {type(data).__name__}")
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
-        values = dict(data)
+        values = known_values(cls, data, where)
         base = VRNNConfig().to_dict()
         model = values.get("model") or {}
         if not isinstance(model, Mapping):
             raise ValueError(f"{where}: 'model' must be a mapping")
         values["model"] = VRNNConfig.from_dict({**base, **model}, where=f"{where}: model")
-        floats = {f.name for f in fields(cls) if f.type == "float"}
-        for name in floats & set(values):  # YAML reads "8e-4" as a string and 1 as an int
-            try:
-                values[name] = float(values[name])
-            except (TypeError, ValueError):
-                raise ValueError(
-                    f"{where}: {name!r} must be a number, got {values[name]!r}"
-                ) from None
         try:
             return cls(**values)
         except ValueError as exc:
@@ -184,11 +148,7 @@ def config_yaml(config: TrainConfig = TrainConfig()) -> str:
     ]
     for name, value in config.model.to_dict().items():
         lines.append(f"  {name}: {value}  # {MODEL_HELP[name]}")
-    for f in fields(config):
-        if f.name == "model":
-            continue
-        value = yaml.safe_dump(getattr(config, f.name)).splitlines()[0]
-        lines.append(f"{f.name}: {value}  # {f.metadata['help']}")
+    lines += yaml_lines(config, skip=("model",))
     return "\n".join(lines) + "\n"
 
 

@@ -28,7 +28,8 @@ path ``package.module:factory``, either optionally followed by factory options:
 Registered names are the entry points of the group ``cocarry.partners`` (:data:`ENTRY_POINT_GROUP`)
 of every installed distribution, read once per process (:func:`registered_partners`). cocarry
 registers its own (``idle``, ``follower``, ``sim-human``, ``rrt``, ``rrt-offline``,
-``rrt-central``, ``vrnn``, ``vrnn-offline``, ``paper-human``) in its ``pyproject.toml``, and a
+``rrt-central``, ``vrnn``, ``vrnn-offline``, ``paper-human``, ``diffusion``, ``diffusion-h``,
+``bc`` and their ``-offline`` forms) in its ``pyproject.toml``, and a
 third-party package registers its partners the same way::
 
     [project.entry-points."cocarry.partners"]

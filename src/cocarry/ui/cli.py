@@ -29,6 +29,8 @@ COMMAND_MODULES = (
     "cocarry.ui.commands.model",
     "cocarry.ui.commands.eval",
     "cocarry.ui.commands.serve",
+    "cocarry.ui.commands.robot",
+    "cocarry.ui.commands.twin",
 )
 
 

@@ -17,7 +17,8 @@ scenarios, and the ground truth for L2/FD/variance, from the demonstrations of t
 ``--data`` dataset. Every episode is saved under OUT/episodes and cached: a killed sweep
 continues where it stopped when run again.
 
-``--clock``: the real-time planners (``vrnn``, ``rrt``) plan on threads of their own, so their
+``--clock``: the real-time planners (``vrnn``, ``rrt``, ``diffusion``, ``diffusion-h``,
+``bc``) plan on threads of their own, so their
 episodes run paced at 30 Hz of wall time, the robot's actions arriving as late as its compute
 makes them (``realtime``, what a person playing meets; about one episode length of wall time per
 episode and worker). Their ``-offline`` forms wait for every cycle and run as fast as the
@@ -82,7 +83,8 @@ def add_teams(sub: argparse._SubParsersAction) -> None:
         default="auto",
         help="realtime: pace episodes at 30 Hz of wall time and apply the robot's actions as late "
         "as its compute time makes them, as a person playing meets it; offline: wait for every "
-        "action (reproducible); auto (default): realtime for the real-time planners (vrnn, rrt), "
+        "action (reproducible); auto (default): realtime for the real-time planners (vrnn, rrt, "
+        "diffusion, diffusion-h, bc), "
         "offline for everything else",
     )
     p.add_argument("--backend", choices=("local", "ray"), default="local")
