@@ -333,7 +333,7 @@ class Bridge:
         repeat the newest pose."""
         reason = DURATION
         try:
-            with _sigterm_interrupts():
+            with sigterm_interrupts():
                 start = time.monotonic()
                 due = start
                 while self.outcome is None:
@@ -422,7 +422,7 @@ def _warm_up_kernels() -> None:
 
 
 @contextmanager
-def _sigterm_interrupts() -> Iterator[None]:
+def sigterm_interrupts() -> Iterator[None]:
     """While inside, SIGTERM raises ``KeyboardInterrupt`` as SIGINT does (main thread only)."""
     if threading.current_thread() is not threading.main_thread():
         yield

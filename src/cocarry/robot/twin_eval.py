@@ -54,7 +54,7 @@ from cocarry.data.episode import load_episode
 from cocarry.eval.episode_metrics import aggregate, episode_summary
 from cocarry.io.atomic import atomic_write, atomic_write_text
 from cocarry.partners.protocol import Partner, close_partners, make_partner
-from cocarry.robot.bridge import DEFAULT_RATE_HZ, Bridge
+from cocarry.robot.bridge import DEFAULT_RATE_HZ, Bridge, sigterm_interrupts
 from cocarry.robot.calibration import Calibration
 from cocarry.robot.ros1 import DEBIAN_PACKAGES, Ros1Transport, RosError
 from cocarry.robot.twin_node import DEFAULT_RATE_HZ as MOCAP_RATE_HZ
@@ -368,13 +368,15 @@ def run_twin_eval(
     ``progress(i, record)`` is called after each episode. Returns the summary (module
     docstring), also written to ``out_dir/summary.json``. A process's ROS node stays on the
     first master it met (rospy), so a second evaluation in one process must be given that
-    master (a private one ends with the first evaluation)."""
+    master (a private one ends with the first evaluation). SIGTERM, like Ctrl+C, raises
+    ``KeyboardInterrupt`` here (main thread), after the private master is stopped."""
     out = Path(out_dir)
     episodes_dir = out / "episodes"
     records: list[dict[str, Any]] = []
     gif_kind: str | None = None
     keep_frames = gif is not None or frames_dir is not None
-    with ros_master(master_uri) as uri:
+    # SIGTERM ends the run as Ctrl+C does, so a private master is stopped on the way out
+    with sigterm_interrupts(), ros_master(master_uri) as uri:
         for i, sc_dict in enumerate(scenarios):
             scenario = Scenario.from_dict(sc_dict)
             ss = np.random.SeedSequence(seed, spawn_key=(i,))
