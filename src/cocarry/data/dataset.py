@@ -149,6 +149,25 @@ def train_val_split(
     return [items[i] for i in order[n_val:]], [items[i] for i in order[:n_val]]
 
 
+def load_train_val(
+    data_dir: str | os.PathLike[str], val_fraction: float, seed: int
+) -> tuple[list[Episode], list[Episode], bool]:
+    """A training run's episodes: the ``train`` and ``val`` splits of ``data_dir``, with val
+    cut from train (:func:`train_val_split`) when the dataset has none; the third value says
+    whether it was. ``ValueError`` naming the directory when train is empty or too small to
+    cut a val split from."""
+    train_eps = load_split(data_dir, "train")
+    val_eps = load_split(data_dir, "val")
+    if not train_eps:
+        raise ValueError(f"{data_dir}: the train split has no episodes")
+    val_cut = not val_eps
+    if val_cut:
+        train_eps, val_eps = train_val_split(train_eps, val_fraction, seed)
+        if not val_eps:
+            raise ValueError(f"{data_dir}: no val split and too few train episodes to cut one")
+    return train_eps, val_eps, val_cut
+
+
 # ------------------------------------------------------------------------------ summaries
 
 

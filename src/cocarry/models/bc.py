@@ -20,7 +20,6 @@ numpy Generator) and repeats it over the whole horizon, so row
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
 
 import numpy as np
 import torch
@@ -30,15 +29,11 @@ from torch import nn
 from cocarry.models.copolicy import (
     ACTION_DIM,
     EXECUTED,
-    FRAME_STEP,
     HORIZON,
     OBS_DIM,
-    OBS_STEPS,
+    CheckpointPolicy,
     check_inputs,
-    checkpoint_config,
     denormalize_actions,
-    load_weights,
-    normalization_arrays,
 )
 from cocarry.models.policy_config import PolicyConfig
 
@@ -80,47 +75,15 @@ def batch_loss(net: BCNet, batch: Mapping[str, torch.Tensor], gen: torch.Generat
     return -net.distribution(batch["obs"]).log_prob(batch["actions"][:, EXECUTED])
 
 
-class BCPolicy:
+class BCPolicy(CheckpointPolicy):
     """A :class:`~cocarry.models.copolicy.JointPolicy` sampling the mixture (module
-    docstring); ``normalization`` as :class:`~cocarry.models.diffusion.DiffusionPolicy`'s."""
+    docstring); ``normalization`` as :class:`~cocarry.models.diffusion.DiffusionPolicy`'s.
+    ``warm_start`` and ``steps`` are accepted and ignored (it has no denoising)."""
 
     kind = "bc"
     uses_human_actions = False
-    obs_steps = OBS_STEPS
-    horizon = HORIZON
-    frame_step = FRAME_STEP
-
-    def __init__(
-        self,
-        net: BCNet,
-        config: PolicyConfig,
-        normalization: Mapping[str, np.ndarray],
-        meta: Mapping[str, Any] | None = None,
-    ) -> None:
-        self.net = net.eval()
-        self.config = config
-        self.norm = {k: np.asarray(v, dtype=np.float32) for k, v in normalization.items()}
-        self.meta: dict[str, Any] = dict(meta or {})
-
-    @classmethod
-    def from_checkpoint(cls, part: Mapping[str, Any], where: str) -> BCPolicy:
-        """The policy of a checked co-policy model dict (:func:`.copolicy.policy_part`)."""
-        config = checkpoint_config(part, where)
-        net = load_weights(make_net(config), part, where)
-        return cls(
-            net, config, normalization_arrays(part["normalization"], where), part.get("meta")
-        )
-
-    def sample(
-        self,
-        obs: np.ndarray,
-        human_actions: np.ndarray | None,
-        rng: np.random.Generator,
-        *,
-        warm_start: np.ndarray | None = None,
-        steps: int | None = None,
-    ) -> np.ndarray:
-        return self.sample_many(obs, human_actions, rng, 1)[0]
+    make_net = staticmethod(make_net)
+    net: BCNet
 
     def sample_many(
         self,

@@ -7,9 +7,18 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
 from dataclasses import field, fields
-from typing import Any
+from typing import Any, Protocol, Self, TypeVar
 
 import yaml
+
+
+class _Config(Protocol):
+    def with_overrides(self, **changes: Any) -> Self: ...
+
+    def to_dict(self) -> dict[str, Any]: ...
+
+
+C = TypeVar("C", bound=_Config)
 
 
 def opt(default: Any, help: str) -> Any:
@@ -71,3 +80,17 @@ def yaml_lines(config: Any, skip: Iterable[str] = ()) -> list[str]:
         value = yaml.safe_dump(getattr(config, f.name)).splitlines()[0]
         lines.append(f"{f.name}: {value}  # {f.metadata['help']}")
     return lines
+
+
+def resumed(stored: C, asked: C | None, overrides: Mapping[str, Any], state_file: Any) -> C:
+    """The configuration a ``--resume`` of the run in ``state_file`` trains with: the run's
+    own (``stored``). Asking for another (``asked`` with ``overrides``; None and None-valued
+    overrides ask for nothing) is a ``ValueError`` naming each differing field."""
+    want, have = (asked or stored).with_overrides(**overrides).to_dict(), stored.to_dict()
+    diff = [f"{k}={want[k]!r} (run has {have[k]!r})" for k in have if want[k] != have[k]]
+    if diff:
+        raise ValueError(
+            f"{state_file}: --resume continues the run with its own configuration; "
+            f"asked for a different {', '.join(diff)}"
+        )
+    return stored

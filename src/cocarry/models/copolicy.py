@@ -64,7 +64,7 @@ from collections.abc import Mapping
 from contextlib import ExitStack
 from importlib import resources
 from pathlib import Path
-from typing import Any, Protocol, TypeVar, runtime_checkable
+from typing import Any, Protocol, Self, TypeVar, runtime_checkable
 
 import numpy as np
 import torch
@@ -211,6 +211,69 @@ class JointPolicy(Protocol):
     ) -> np.ndarray:
         """``n`` plans for the same inputs in one batch, (n, :data:`HORIZON`, 4)."""
         ...
+
+
+class CheckpointPolicy:
+    """What the shipped co-policies (:class:`~cocarry.models.diffusion.DiffusionPolicy`,
+    :class:`~cocarry.models.bc.BCPolicy`) share: their network (in eval mode), training
+    configuration, normalisation statistics (float32 arrays) and checkpoint meta, built from a
+    checked checkpoint part by :meth:`from_checkpoint` through the subclass's ``make_net``;
+    :meth:`sample` is one plan of the subclass's :meth:`sample_many`."""
+
+    obs_steps = OBS_STEPS
+    horizon = HORIZON
+    frame_step = FRAME_STEP
+
+    def __init__(
+        self,
+        net: torch.nn.Module,
+        config: PolicyConfig,
+        normalization: Mapping[str, np.ndarray],
+        meta: Mapping[str, Any] | None = None,
+    ) -> None:
+        self.net = net.eval()
+        self.config = config
+        self.norm = {k: np.asarray(v, dtype=np.float32) for k, v in normalization.items()}
+        self.meta: dict[str, Any] = dict(meta or {})
+
+    @staticmethod
+    def make_net(config: PolicyConfig) -> torch.nn.Module:
+        """The untrained network of ``config`` (each subclass names its own)."""
+        raise NotImplementedError
+
+    @classmethod
+    def from_checkpoint(cls, part: Mapping[str, Any], where: str) -> Self:
+        """The policy of a checked co-policy model dict (:func:`policy_part`)."""
+        config = checkpoint_config(part, where)
+        net = load_weights(cls.make_net(config), part, where)
+        return cls(
+            net, config, normalization_arrays(part["normalization"], where), part.get("meta")
+        )
+
+    def sample(
+        self,
+        obs: np.ndarray,
+        human_actions: np.ndarray | None,
+        rng: np.random.Generator,
+        *,
+        warm_start: np.ndarray | None = None,
+        steps: int | None = None,
+    ) -> np.ndarray:
+        """One plan: :meth:`sample_many` with ``n = 1`` (:meth:`JointPolicy.sample`)."""
+        return self.sample_many(obs, human_actions, rng, 1, warm_start=warm_start, steps=steps)[0]
+
+    def sample_many(
+        self,
+        obs: np.ndarray,
+        human_actions: np.ndarray | None,
+        rng: np.random.Generator,
+        n: int,
+        *,
+        warm_start: np.ndarray | None = None,
+        steps: int | None = None,
+    ) -> np.ndarray:
+        """``n`` plans in one batch (:meth:`JointPolicy.sample_many`; each subclass's)."""
+        raise NotImplementedError
 
 
 def check_inputs(

@@ -2,9 +2,9 @@
 sequences conditioned on the recent observations (``diffusion``) and also on the human's
 recent forces (``diffusion-h``); conventions in :mod:`cocarry.models.copolicy`.
 
-Denoiser choice (2 cores, batch 256 train step / one n=1 forward): causal Transformer 64x3
-65 ms / 1.0 ms (236k parameters) vs 1-D FiLM U-Net (64, 128) 79 ms / 1.3 ms (616k), so the
-Transformer (the paper's family, 8x256 there: 219 ms / 3.1 ms at 128x4 here).
+Denoiser choice: a small causal Transformer (the paper's family, 8 layers x 256 there), which
+trained and sampled faster here than a 1-D FiLM U-Net and than a wider Transformer (the
+timings: ``docs/experiments.md``, 2026-12-16).
 
 :class:`Denoiser` (the Diffusion Policy's ``TransformerForDiffusion``, smaller): the noisy
 sequence's :data:`~cocarry.models.copolicy.HORIZON` action tokens (a linear embedding plus a
@@ -41,16 +41,13 @@ from torch import nn
 
 from cocarry.models.copolicy import (
     ACTION_DIM,
-    FRAME_STEP,
     HORIZON,
     HUMAN_DIM,
     OBS_DIM,
     OBS_STEPS,
+    CheckpointPolicy,
     check_inputs,
-    checkpoint_config,
     denormalize_actions,
-    load_weights,
-    normalization_arrays,
     normalize_actions,
 )
 from cocarry.models.policy_config import PolicyConfig
@@ -157,15 +154,14 @@ def batch_loss(
     return ((pred - noise) ** 2).mean(dim=(1, 2))
 
 
-class DiffusionPolicy:
+class DiffusionPolicy(CheckpointPolicy):
     """A :class:`~cocarry.models.copolicy.JointPolicy` sampling the denoiser (module
     docstring). ``normalization``: float32 arrays ``obs_mean``, ``obs_std`` (18,) and
     ``act_min``, ``act_max`` (4,). Thread-safe: sampling keeps no state besides one DDIM
     scheduler per step count, made once under a lock."""
 
-    obs_steps = OBS_STEPS
-    horizon = HORIZON
-    frame_step = FRAME_STEP
+    make_net = staticmethod(make_net)
+    net: Denoiser
 
     def __init__(
         self,
@@ -174,40 +170,17 @@ class DiffusionPolicy:
         normalization: Mapping[str, np.ndarray],
         meta: Mapping[str, Any] | None = None,
     ) -> None:
-        self.net = net.eval()
-        self.config = config
+        super().__init__(net, config, normalization, meta)
         self.kind = config.model
         self.uses_human_actions = self.kind == "diffusion-h"
-        self.norm = {k: np.asarray(v, dtype=np.float32) for k, v in normalization.items()}
-        self.meta: dict[str, Any] = dict(meta or {})
         self._schedulers: dict[int, Any] = {}  # diffusers ships no types
         self._lock = threading.Lock()
-
-    @classmethod
-    def from_checkpoint(cls, part: Mapping[str, Any], where: str) -> DiffusionPolicy:
-        """The policy of a checked co-policy model dict (:func:`.copolicy.policy_part`)."""
-        config = checkpoint_config(part, where)
-        net = load_weights(make_net(config), part, where)
-        return cls(
-            net, config, normalization_arrays(part["normalization"], where), part.get("meta")
-        )
 
     def _scheduler(self, steps: int) -> Any:
         with self._lock:
             if steps not in self._schedulers:
                 self._schedulers[steps] = sample_scheduler(steps)
             return self._schedulers[steps]
-
-    def sample(
-        self,
-        obs: np.ndarray,
-        human_actions: np.ndarray | None,
-        rng: np.random.Generator,
-        *,
-        warm_start: np.ndarray | None = None,
-        steps: int | None = None,
-    ) -> np.ndarray:
-        return self.sample_many(obs, human_actions, rng, 1, warm_start=warm_start, steps=steps)[0]
 
     def sample_many(
         self,

@@ -57,10 +57,11 @@ import numpy as np
 import torch
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 
-from cocarry.data.dataset import load_split, train_val_split
+from cocarry.data.dataset import load_train_val
 from cocarry.data.episode import Episode
 from cocarry.io.atomic import atomic_write_text
 from cocarry.models.checkpoint import BEST, LAST, read_training_state, save_torch
+from cocarry.models.config_fields import resumed
 from cocarry.models.copolicy import (
     FRAME_STEP,
     HORIZON,
@@ -194,15 +195,7 @@ class PolicyData:
 
 def prepare_policy_data(data_dir: str | os.PathLike[str], config: PolicyConfig) -> PolicyData:
     """Load the splits, cut them into windows and normalise them (module docstring)."""
-    train_eps = load_split(data_dir, "train")
-    val_eps = load_split(data_dir, "val")
-    if not train_eps:
-        raise ValueError(f"{data_dir}: the train split has no episodes")
-    val_cut = not val_eps
-    if val_cut:
-        train_eps, val_eps = train_val_split(train_eps, config.val_fraction, config.seed)
-        if not val_eps:
-            raise ValueError(f"{data_dir}: no val split and too few train episodes to cut one")
+    train_eps, val_eps, val_cut = load_train_val(data_dir, config.val_fraction, config.seed)
     if config.mirror:
         train_eps = train_eps + [mirror_episode(ep) for ep in train_eps]
     train, val = (cut_policy_windows(eps, config.stride) for eps in (train_eps, val_eps))
@@ -285,14 +278,7 @@ def _resumed_config(
     saved: Mapping[str, Any], state_file: Path, config: PolicyConfig | None, overrides: Mapping
 ) -> PolicyConfig:
     stored = PolicyConfig.from_dict(saved["train_config"], where=f"{state_file}: train_config")
-    asked, have = (config or stored).with_overrides(**overrides).to_dict(), stored.to_dict()
-    diff = [f"{k}={asked[k]!r} (run has {have[k]!r})" for k in have if asked[k] != have[k]]
-    if diff:
-        raise ValueError(
-            f"{state_file}: --resume continues the run with its own configuration; "
-            f"asked for a different {', '.join(diff)}"
-        )
-    return stored
+    return resumed(stored, config, overrides, state_file)
 
 
 def train_policy(

@@ -59,7 +59,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from cocarry.data.dataset import load_split, train_val_split
+from cocarry.data.dataset import load_train_val
 from cocarry.data.episode import Episode
 from cocarry.io.atomic import atomic_write_text
 from cocarry.models.checkpoint import (
@@ -70,6 +70,7 @@ from cocarry.models.checkpoint import (
     save_model,
     save_torch,
 )
+from cocarry.models.config_fields import resumed
 from cocarry.models.motion import MotionModel
 from cocarry.models.training_config import TrainConfig, config_yaml
 from cocarry.models.vrnn import VRNN
@@ -100,15 +101,7 @@ class TrainData:
 def prepare_data(data_dir: str | os.PathLike[str], config: TrainConfig) -> TrainData:
     """Load the train and val splits (cutting val from train if the dataset has none) and
     cut both into windows."""
-    train_eps = load_split(data_dir, "train")
-    val_eps = load_split(data_dir, "val")
-    if not train_eps:
-        raise ValueError(f"{data_dir}: the train split has no episodes")
-    val_cut = not val_eps
-    if val_cut:
-        train_eps, val_eps = train_val_split(train_eps, config.val_fraction, config.seed)
-        if not val_eps:
-            raise ValueError(f"{data_dir}: no val split and too few train episodes to cut one")
+    train_eps, val_eps, val_cut = load_train_val(data_dir, config.val_fraction, config.seed)
     m = config.model
     kw = dict(
         length=m.length, frame_skip=m.frame_skip, stride=config.stride, min_steps=config.min_steps
@@ -379,14 +372,7 @@ def train(
     if resume:
         saved = read_training_state(state_file, TRAIN_FORMAT, TRAIN_FORMAT_VERSION)
         stored = TrainConfig.from_dict(saved["train_config"], where=f"{state_file}: train_config")
-        asked, have = (config or stored).with_overrides(**overrides).to_dict(), stored.to_dict()
-        diff = [f"{k}={asked[k]!r} (run has {have[k]!r})" for k in have if asked[k] != have[k]]
-        if diff:
-            raise ValueError(
-                f"{state_file}: --resume continues the run with its own configuration; "
-                f"asked for a different {', '.join(diff)}"
-            )
-        config = stored
+        config = resumed(stored, config, overrides, state_file)
     elif state_file.exists():
         raise FileExistsError(
             f"{state_file} exists: use --resume to continue that run, or another --out"
