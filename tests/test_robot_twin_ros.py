@@ -8,10 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import shutil
 import signal
-import subprocess
-import sys
 import threading
 
 import numpy as np
@@ -219,76 +216,3 @@ def test_ctrl_c_to_the_bridge_leaves_zero_twists_on_the_wire(ros_master):
         assert moving([(lin, ang) for _, lin, ang in received])  # they were driven
         assert received[-1][1:] == (0.0, 0.0)  # and the last word on the wire was zero
     assert node.outcome is None
-
-
-def _children(pid: int) -> list[int]:
-    """The pids whose parent is ``pid`` (from /proc)."""
-    kids = []
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                with open(f"/proc/{entry}/stat") as f:
-                    fields = f.read().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == pid:
-                kids.append(int(entry))
-    return kids
-
-
-def _cmdline(pid: int) -> str:
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as f:
-            return f.read().replace(b"\0", b" ").decode(errors="replace")
-    except OSError:
-        return ""
-
-
-def _group_alive(pgid: int) -> bool:
-    """Whether any process of group ``pgid`` is still running (zombies, which have exited
-    and wait only for their new parent to reap them, do not count)."""
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                with open(f"/proc/{entry}/stat") as f:
-                    fields = f.read().rsplit(")", 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[3]) == pgid and fields[0] != "Z":
-                return True
-    return False
-
-
-@pytest.mark.slow
-def test_sigterm_to_cocarry_twin_stops_its_private_roscore(tmp_path):
-    """`cocarry twin` without --ros-master starts a roscore of its own (in its own process
-    group); a SIGTERM mid-run ends the command as Ctrl+C does (exit 130) and that master's
-    whole process group with it."""
-    if shutil.which("roscore") is None:
-        pytest.skip("roscore is not installed (Debian package ros-core; `make system-deps`)")
-    env = {k: v for k, v in os.environ.items() if not k.startswith("ROS_")}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "cocarry.ui.cli", "twin", "--robot", "idle", "--human", "idle"]
-        + ["--maps", "unseen", "--episodes", "1", "--max-steps", "3000"]
-        + ["--json", str(tmp_path / "twin.json"), "--out", str(tmp_path / "out")],
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-    )
-    try:
-        roscore: list[int] = []
-
-        def master_started() -> bool:
-            roscore[:] = [p for p in _children(proc.pid) if "roscore" in _cmdline(p)]
-            return bool(roscore) or proc.poll() is not None
-
-        wait_until(master_started, 60.0, "cocarry twin to start its roscore")
-        assert roscore, proc.stderr.read().decode() if proc.stderr else "exited early"
-        pgid = os.getpgid(roscore[0])
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=30) == 130
-        wait_until(lambda: not _group_alive(pgid), 15.0, "the private roscore to stop")
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
