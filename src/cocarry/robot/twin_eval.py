@@ -65,6 +65,9 @@ from cocarry.sim.scenario import Scenario
 from cocarry.sim.table_carry import MAX_STEPS
 
 MASTER_START_TIMEOUT_S = 30.0
+ROSCORE_STOP_TIMEOUT_S = 10.0  # SIGINT to SIGKILL for roslaunch
+ROSCORE_LINGER_S = 1.0  # how long a roslaunch whose nodes are gone may take to exit
+NODE_STOP_TIMEOUT_S = 5.0  # per signal, for a node that outlived roslaunch
 GIF_FPS = 10.0  # frames kept per second of an episode for its GIF
 FRAME_SIZE = (640, 360)  # width, height of the offscreen frames
 END_GRACE_TICKS = 2  # bridge ticks it has to see the twin's outcome itself before being stopped
@@ -121,20 +124,113 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _master_answers(uri: str) -> bool:
+def _master_pid(uri: str) -> int | None:
+    """The pid of the ROS master answering at ``uri``, None while none answers."""
     try:
         answer: Any = xmlrpc.client.ServerProxy(uri).getPid("/cocarry_probe")
     except (OSError, xmlrpc.client.Error):
-        return False
-    return bool(answer[0] == 1)
+        return None
+    return int(answer[2]) if answer[0] == 1 else None
+
+
+def _proc_stat(pid: int) -> tuple[str, int, int] | None:
+    """State, parent pid and start time (clock ticks after boot) of process ``pid`` from
+    ``/proc``; None when there is no such process."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return fields[0], int(fields[1]), int(fields[19])
+
+
+def _children(pid: int) -> dict[int, int]:
+    """The processes whose parent is ``pid``: pid -> start time."""
+    kids = {}
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            stat = _proc_stat(int(entry))
+            if stat is not None and stat[1] == pid:
+                kids[int(entry)] = stat[2]
+    return kids
+
+
+def _running(pid: int, started: int) -> bool:
+    """Whether process ``pid`` that started at ``started`` still runs: an exited process
+    waiting to be reaped (zombie) does not, nor a later process that reuses the pid."""
+    stat = _proc_stat(pid)
+    return stat is not None and stat[2] == started and stat[0] not in ("Z", "X")
+
+
+def _signal_node(pid: int, sig: int) -> None:
+    """``sig`` to a node's process group where it leads one (roslaunch starts each node with
+    ``setsid``), else to the process."""
+    try:
+        if os.getpgid(pid) == pid:
+            os.killpg(pid, sig)
+        else:
+            os.kill(pid, sig)
+    except ProcessLookupError:
+        pass
+
+
+def _stop_roscore(proc: subprocess.Popen[bytes], nodes: dict[int, int]) -> None:
+    """Stop a private roscore and every node it started (``nodes``, pid -> start time, the
+    master's among them once it answered; its children are added as they are seen).
+
+    roslaunch starts each node (rosmaster, rosout) in a session of its own, so signalling the
+    roscore's process group reaches roslaunch only: it stops its nodes itself on SIGINT, but
+    a roslaunch killed before it has (SIGKILL after :data:`ROSCORE_STOP_TIMEOUT_S`) would
+    leave them running, reparented away from this process. So the nodes are watched here and
+    stopped directly (SIGINT, then SIGKILL) if they outlive roslaunch, and this returns only
+    once they no longer run. A roslaunch whose nodes are all gone gets
+    :data:`ROSCORE_LINGER_S` to exit before it is killed (one interrupted while waiting for its
+    master to come up waits out its own 10 s start-up timeout otherwise)."""
+    nodes.update(_children(proc.pid))
+    try:
+        os.killpg(proc.pid, signal.SIGINT)
+    except ProcessLookupError:
+        pass
+    deadline = time.monotonic() + ROSCORE_STOP_TIMEOUT_S
+    nodes_gone_at: float | None = None
+    while proc.poll() is None:
+        nodes.update(_children(proc.pid))
+        now = time.monotonic()
+        if any(_running(pid, started) for pid, started in nodes.items()):
+            nodes_gone_at = None
+        elif nodes_gone_at is None:
+            nodes_gone_at = now
+        if now > deadline or (nodes_gone_at is not None and now > nodes_gone_at + ROSCORE_LINGER_S):
+            break
+        time.sleep(0.05)
+    if proc.poll() is None:
+        nodes.update(_children(proc.pid))  # the last look: a killed roslaunch starts no more
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.wait()
+    for sig, wait_s in (
+        (signal.SIGINT, NODE_STOP_TIMEOUT_S),
+        (signal.SIGKILL, NODE_STOP_TIMEOUT_S),
+    ):
+        left = [pid for pid, started in nodes.items() if _running(pid, started)]
+        if not left:
+            return
+        for pid in left:
+            _signal_node(pid, sig)
+        deadline = time.monotonic() + wait_s
+        while time.monotonic() < deadline and any(_running(pid, nodes[pid]) for pid in left):
+            time.sleep(0.05)
 
 
 @contextmanager
 def ros_master(uri: str | None = None) -> Iterator[str]:
     """The ROS master to use: ``uri`` as given, or a private ``roscore -p PORT`` on a free
-    loopback port (its own process group, logs and ROS home in a temporary directory;
+    loopback port (its own session, logs and ROS home in a temporary directory;
     ``ROS_MASTER_URI`` and ``ROS_HOSTNAME=127.0.0.1`` are set for this process while it runs,
-    then restored). The master is stopped (SIGINT, SIGKILL after 10 s) on the way out.
+    then restored). On the way out the roscore and the nodes it started, the master
+    included, are stopped before this returns (:func:`_stop_roscore`).
     :class:`~cocarry.robot.ros1.RosError` when roscore is missing or does not start."""
     if uri is not None:
         yield uri
@@ -152,6 +248,7 @@ def ros_master(uri: str | None = None) -> Iterator[str]:
         "ROS_LOG_DIR": str(home / "log"),
     }
     saved = {key: os.environ.get(key) for key in env}
+    nodes: dict[int, int] = {}
     with open(home / "roscore.log", "wb") as log:
         proc = subprocess.Popen(
             [roscore, "-p", str(port)],
@@ -162,23 +259,19 @@ def ros_master(uri: str | None = None) -> Iterator[str]:
         )
         try:
             deadline = time.monotonic() + MASTER_START_TIMEOUT_S
-            while not _master_answers(own):
+            while (master := _master_pid(own)) is None:
                 if proc.poll() is not None or time.monotonic() > deadline:
                     log.flush()
                     tail = (home / "roscore.log").read_text(errors="replace")[-300:]
                     raise RosError(f"roscore -p {port} did not start: {' '.join(tail.split())}")
                 time.sleep(0.05)
+            stat = _proc_stat(master)
+            if stat is not None:
+                nodes[master] = stat[2]
             os.environ.update(env)
             yield own
         finally:
-            try:
-                os.killpg(proc.pid, signal.SIGINT)
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
-            except ProcessLookupError:
-                pass
+            _stop_roscore(proc, nodes)
             for key, value in saved.items():
                 if value is None:
                     os.environ.pop(key, None)
