@@ -119,3 +119,14 @@ def test_plan_protocol_with_a_custom_source():
     assert s["fd_1e3_per_dim"]["x"] * 1e3 == pytest.approx(9.0 * 10, rel=1e-6)
     assert s["fd_1e3_per_dim"]["y"] * 1e3 == pytest.approx(16.0 * 10, rel=1e-6)
     assert len(shifted.panels) == 1  # both episodes share one map: one figure panel
+
+
+def test_gaussian_frechet_of_singular_covariances_is_real_and_exact():
+    """Two trajectories in 180 dimensions give rank-1 covariances a a^T and b b^T, whose
+    product's square root sqrtm cannot take; Tr sqrtm(S1 S2) is |a . b| exactly."""
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=180), rng.normal(size=180)
+    fd = gaussian_frechet(np.zeros(180), np.outer(a, a), np.zeros(180), np.outer(b, b))
+    assert fd == pytest.approx(a @ a + b @ b - 2 * abs(a @ b), rel=1e-6)
+    runs = rng.normal(size=(2, 60, 3))
+    assert frechet_distance(runs, runs) == pytest.approx(0.0, abs=1e-6)

@@ -7,11 +7,21 @@ import pytest
 
 from cocarry.ui.cli import main
 
-PLANNERS = ("Dec-RRT", "VRNN", "VRNN-paper", "Diffusion", "Diffusion-H", "BC")
+PLANNERS = (
+    "Dec-RRT",
+    "VRNN",
+    "VRNN-paper",
+    "Diffusion",
+    "Diffusion-H",
+    "BC",
+    "VRNN-person",
+    "Dec-RRT-hesitating",
+)
 COPOLICIES = ("Diffusion", "Diffusion-H", "BC")
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)  # two quick runs of 8 planners (about 4 min on 2 idle cores)
 def test_quick_reproduce_writes_a_complete_report_and_repeats_itself(tmp_path, capsys):
     out = tmp_path / "repro"
     assert main(["reproduce", "--out", str(out), "--quick", "--workers", "2"]) == 0
@@ -44,7 +54,7 @@ def test_quick_reproduce_writes_a_complete_report_and_repeats_itself(tmp_path, c
             cell["l2"] > 0 and cell["fd_1e3"] >= 0 and set(cell["variance"]) == {"x", "y", "theta"}
         )
     cells = metrics["table3_task"]
-    # 2 map sets x 6 planners x 3 kinds of human partner (two simulated families, playback)
+    # 2 map sets x 8 planners x 3 kinds of human partner (two simulated families, playback)
     assert set(cells) == {
         f"{maps}/{planner}/{human}"
         for maps in ("holdout", "unseen")
@@ -53,11 +63,14 @@ def test_quick_reproduce_writes_a_complete_report_and_repeats_itself(tmp_path, c
     }
     assert metrics["planners"]["VRNN-paper"] == "vrnn-offline?model=paper"
     assert metrics["planners"]["Diffusion-H"] == "diffusion-h-offline"
+    assert metrics["planners"]["VRNN-person"] == "vrnn-offline?pace=person"
+    assert metrics["planners"]["Dec-RRT-hesitating"].endswith("&hesitate=true")
     for cell in cells.values():
         assert cell["episodes"] == 2 and 0 <= cell["success_rate"] <= 1
     assert set(metrics["table2_trajectories"]) == set(cells)
     assert set(metrics["human_likeness"]) == set(PLANNERS)
-    for s in metrics["human_likeness"].values():
+    assert set(metrics["human_likeness_paper_human"]) == set(PLANNERS)
+    for s in [*metrics["human_likeness"].values(), *metrics["human_likeness_paper_human"].values()]:
         assert set(s["variants"]) == {"perceivable", "all"}
         for v in s["variants"].values():
             assert 0 <= v["auc"] <= 1 and 0 <= v["judged_human_share"] <= 1
@@ -71,6 +84,9 @@ def test_quick_reproduce_writes_a_complete_report_and_repeats_itself(tmp_path, c
             auc = metrics["human_likeness"][planner]["variants"][variant]["auc"]
             assert f"| {planner} | {variant} | {auc:.3f} |" in likeness and paper in likeness
     assert "vs human pairs" in likeness
+    auc = metrics["human_likeness_paper_human"]["VRNN-person"]["variants"]["perceivable"]["auc"]
+    assert f"| VRNN-person | perceivable | {auc:.3f} |" in likeness
+    assert "success_vs_likeness.png" in likeness
     for heading in (
         "Table I",
         "Table III",
@@ -86,9 +102,10 @@ def test_quick_reproduce_writes_a_complete_report_and_repeats_itself(tmp_path, c
         "trajectories.png",
         "interaction_forces.png",
         "success_time.png",
+        "success_vs_likeness.png",
     ):
         assert (out / "figures" / fig).stat().st_size > 1000
-    assert len(list((out / "figures").glob("episode_*.gif"))) == 6  # one per planner
+    assert len(list((out / "figures").glob("episode_*.gif"))) == 8  # one per planner
     assert metrics["seed"] == 0 and metrics["versions"]["cocarry"]
 
     # the motion judge: demonstrations of both test splits, the reference, and each planner
@@ -143,6 +160,7 @@ def test_quick_reproduce_writes_a_complete_report_and_repeats_itself(tmp_path, c
         "table3_task",
         "table2_trajectories",
         "human_likeness",
+        "human_likeness_paper_human",
         "motion_judge",
     ):
         assert _without_timings(second[table]) == _without_timings(metrics[table]), table

@@ -63,7 +63,11 @@ def test_the_shipped_example_is_the_papers_design() -> None:
     path = resources.files("cocarry").joinpath("studies/turing.yaml")
     p = load_protocol(Path(str(path)))
     assert p.map_sets == ("unseen", "train") and p.order == "counterbalanced"
-    assert dict(p.conditions) == {"vrnn": "vrnn", "rrt": "rrt", "human": "human"}
+    assert dict(p.conditions) == {
+        "vrnn": "vrnn?pace=person",  # the human-like behaviour (issue 22)
+        "rrt": "rrt?hesitate=true",
+        "human": "human",
+    }
     assert p.robot_conditions == ["vrnn", "rrt"] and p.partner_type("human") == "human"
     # 2 sections x 2 blocks x (10 planner + 5 confederate) = 60 trials (the paper's count)
     assert p.trials_per_participant == 60

@@ -15,7 +15,6 @@ so that a turn through 0 is not a jump of 2 pi.
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 
 FD_UNIT = 1e3
 DIM_NAMES = ("x", "y", "theta")
@@ -70,23 +69,18 @@ def _gaussian(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def gaussian_frechet(mu1: np.ndarray, cov1: np.ndarray, mu2: np.ndarray, cov2: np.ndarray) -> float:
     """||mu1 - mu2||^2 + Tr(S1 + S2 - 2 sqrtm(S1 S2)) (the Frechet / 2-Wasserstein distance
-    between Gaussians). sqrtm of a product of covariance matrices is real in exact
-    arithmetic; the tiny imaginary parts rounding leaves are dropped, and a singular product
-    that sqrtm cannot handle is regularised by a small multiple of the identity."""
+    between Gaussians). Tr sqrtm(S1 S2) is computed as the sum of the square roots of the
+    eigenvalues of the symmetric S1^1/2 S2 S1^1/2, which has the same eigenvalues: real and
+    stable also when the covariances are singular (a handful of trajectories in a high
+    dimension), where sqrtm of the product itself is not."""
     diff = mu1 - mu2
-    covmean = scipy.linalg.sqrtm(cov1 @ cov2)
-    if not np.isfinite(covmean).all():
-        eps = 1e-6 * max(np.trace(cov1), np.trace(cov2), 1.0) / len(cov1)
-        offset = eps * np.eye(len(cov1))
-        covmean = scipy.linalg.sqrtm((cov1 + offset) @ (cov2 + offset))
-    if np.iscomplexobj(covmean):
-        scale = max(np.abs(covmean).max(), 1e-12)
-        if np.abs(covmean.imag).max() > 1e-3 * scale:
-            raise ValueError(
-                f"sqrtm returned a large imaginary part ({np.abs(covmean.imag).max():.3g})"
-            )
-        covmean = covmean.real
-    value = float(diff @ diff + np.trace(cov1) + np.trace(cov2) - 2.0 * np.trace(covmean))
+    w, v = np.linalg.eigh(np.atleast_2d(cov1))
+    root1 = (v * np.sqrt(np.clip(w, 0.0, None))) @ v.T
+    inner = root1 @ np.atleast_2d(cov2) @ root1
+    trace_covmean = float(
+        np.sqrt(np.clip(np.linalg.eigvalsh(0.5 * (inner + inner.T)), 0.0, None)).sum()
+    )
+    value = float(diff @ diff + np.trace(cov1) + np.trace(cov2) - 2.0 * trace_covmean)
     return max(value, 0.0)
 
 

@@ -55,6 +55,8 @@ COLORS = {
     "Diffusion": "tab:green",
     "Diffusion-H": "tab:olive",
     "BC": "tab:purple",
+    "VRNN-person": "navy",
+    "Dec-RRT-hesitating": "darkorange",
 }
 
 
@@ -62,7 +64,7 @@ def paper_row(planner: str) -> str:
     """The paper's row for one of the report's planners: every VRNN variant is compared with the
     paper's VRNN (its numbers come from the paper's own model), every centralized RRT with its
     centralized RRT."""
-    for base in ("VRNN", "Centralized RRT"):
+    for base in ("VRNN", "Centralized RRT", "Dec-RRT"):
         if planner.startswith(base):
             return base
     return planner
@@ -228,9 +230,13 @@ def _table2(metrics: dict) -> str:
     )
 
 
-def _turing(metrics: dict) -> str:
+# Human family of a Table III cell -> where its runs' human-likeness lies in the metrics.
+LIKENESS_KEYS = {"simulated": "human_likeness", "paper-human": "human_likeness_paper_human"}
+
+
+def _turing(metrics: dict, key: str = "human_likeness") -> str:
     rows = []
-    for planner, s in metrics["human_likeness"].items():
+    for planner, s in metrics.get(key, {}).items():
         paper = PAPER_TURING.get(paper_row(planner))
         for variant, v in s["variants"].items():
             rows.append(
@@ -479,6 +485,35 @@ def task_figure(metrics: dict, path: Path) -> None:
     save_figure(fig, str(path))
 
 
+def likeness_figure(metrics: dict, path: Path) -> None:
+    """Success (both splits' cells pooled) against the perceivable judge's AUC, one point per
+    planner and setting, one panel per family of simulated people: the trade-off between
+    reaching the goal and moving like a person."""
+    fig, axes = plt.subplots(1, len(LIKENESS_KEYS), figsize=(11, 4), sharey=True)
+    for ax, (human, key) in zip(axes, LIKENESS_KEYS.items(), strict=True):
+        for planner, s in metrics.get(key, {}).items():
+            cells = [
+                c for k, c in metrics["table3_task"].items() if k.split("/")[1:] == [planner, human]
+            ]
+            episodes = sum(c["episodes"] for c in cells)
+            if not episodes:
+                continue
+            success = 100 * sum(c["success_rate"] * c["episodes"] for c in cells) / episodes
+            auc = s["variants"]["perceivable"]["auc"]
+            ax.scatter(auc, success, color=COLORS.get(planner, "gray"), s=40, zorder=3)
+            ax.annotate(
+                planner, (auc, success), fontsize=7, xytext=(4, 3), textcoords="offset points"
+            )
+        ax.axvline(0.5, color="gray", ls=":", lw=1)
+        ax.set_xlim(0.4, 1.02)
+        ax.set_ylim(0, 105)
+        ax.set_xlabel("perceivable-feature AUC against human pairs (0.5 = indistinguishable)")
+        ax.set_title(f"with {human} people", fontsize=9)
+    axes[0].set_ylabel("success % (holdout and unseen)")
+    fig.tight_layout()
+    save_figure(fig, str(path))
+
+
 def planner_gifs(cells: list[dict], out: Path) -> dict[str, str]:
     """One GIF per planner: its first successful run with a simulated person (else its first
     run), the chosen plan drawn on every frame."""
@@ -514,6 +549,7 @@ def write_reproduce_report(
     forces_figure(cells, figs / "interaction_forces.png")
     task_figure(metrics, figs / "success_time.png")
     motion_figure(metrics, figs / "motion_error.png")
+    likeness_figure(metrics, figs / "success_vs_likeness.png")
     gifs = planner_gifs(cells, figs)
     metrics["figures"] = {
         "plans": "figures/plans_vs_ground_truth.png",
@@ -521,6 +557,7 @@ def write_reproduce_report(
         "forces": "figures/interaction_forces.png",
         "task": "figures/success_time.png",
         "motion": "figures/motion_error.png",
+        "likeness": "figures/success_vs_likeness.png",
         "gifs": {k: f"figures/{v}" for k, v in gifs.items()},
     }
     v = metrics["versions"]
@@ -591,6 +628,17 @@ motion and the interaction force at their handle), `all` also sees both ends' ow
 of trials in which real participants took the planner for a human.
 
 {_turing(metrics)}
+
+The same judge and demonstrations, each planner's runs with the `paper-human` family instead
+(those people move differently from the demonstrators themselves, straighter and with less
+squeeze, so every planner is easier to tell apart here; compare planners within a family):
+
+{_turing(metrics, "human_likeness_paper_human")}
+
+Success against human-likeness, per family: up and to the left is a planner that reaches the
+goal and moves like a person.
+
+![success vs likeness](figures/success_vs_likeness.png)
 
 Why it tells them apart: the top features of each judge by permutation importance (the drop in
 held-out AUC when the feature is shuffled within each held-out fold, mean +/- sd over repeats),

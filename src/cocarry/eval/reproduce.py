@@ -14,15 +14,16 @@ Steps (each timed, each writing JSON under ``OUT``):
    splits (:mod:`cocarry.eval.plans`),
 4. Table III: success rate and time to completion with a human partner, Dec-RRT vs VRNN vs
    VRNN-paper vs the co-policies (``diffusion-offline``, ``diffusion-h-offline``,
-   ``bc-offline``), on the holdout and unseen demonstrations' scenarios, with two families of
-   simulated people (``sim-human``: strangers, never in the training pairs; ``paper-human``:
-   intent from the paper's model of real people) and with data playback of the
-   demonstrators' human-side actions,
+   ``bc-offline``) vs the human-like settings of the paper's planners (``VRNN-person``:
+   ``pace=person``; ``Dec-RRT-hesitating``: ``hesitate=true``), on the holdout and unseen
+   demonstrations' scenarios, with two families of simulated people (``sim-human``:
+   strangers, never in the training pairs; ``paper-human``: intent from the paper's model of
+   real people) and with data playback of the demonstrators' human-side actions,
 5. Table II: those human-in-the-loop trajectories against the ground-truth demonstrations,
-6. a human-likeness score standing in for the Turing test (:mod:`cocarry.eval.humanlike`),
-   and the motion error under the paper's model of real people
-   (:mod:`cocarry.eval.motion_judge`) for the test splits' demonstrations and each planner's
-   runs with simulated people,
+6. a human-likeness score standing in for the Turing test (:mod:`cocarry.eval.humanlike`)
+   of each planner's runs with either family of simulated people, and the motion error under
+   the paper's model of real people (:mod:`cocarry.eval.motion_judge`) for the test splits'
+   demonstrations and each planner's runs with simulated people,
 7. interaction forces along trajectories and their distribution per planner,
 
 then ``report.md`` with figures and GIFs (:mod:`cocarry.eval.report`) and ``metrics.json``.
@@ -76,6 +77,15 @@ PLANNERS = {
     "Diffusion-H": "diffusion-h-offline",
     "BC": "bc-offline",
 }
+# The paper's planners with a person's timing and, for the VRNN, strength (issue 22): the
+# behaviour the study protocol's conditions use (cocarry/studies/turing.yaml).
+HUMANLIKE = {
+    "VRNN-person": PLANNERS["VRNN"] + "?pace=person",
+    "Dec-RRT-hesitating": PLANNERS["Dec-RRT"] + "&hesitate=true",
+}
+PLANNERS.update(HUMANLIKE)
+# Planners on the shipped model, which --model / --train replace (VRNN-paper keeps its own).
+SHIPPED_VRNN = ("VRNN", "VRNN-person")
 # Table I's co-policy sources: report label -> checkpoint (cocarry.models.copolicy.load_policy).
 COPOLICIES = {"Diffusion": "diffusion", "Diffusion-H": "diffusion-h", "BC": "bc"}
 # Report label of a human partner -> its spec (None: playback of each scenario's demonstration).
@@ -146,7 +156,7 @@ def _model_spec(model: str | None, planners: dict[str, str]) -> dict[str, str]:
     if model is None:
         return dict(planners)
     return {
-        k: (f"{v}{'&' if '?' in v else '?'}model={model}" if k == "VRNN" else v)
+        k: (f"{v}{'&' if '?' in v else '?'}model={model}" if k in SHIPPED_VRNN else v)
         for k, v in planners.items()
     }
 
@@ -201,11 +211,12 @@ def _plan_tables(
 def _teams(
     data: Path, out: Path, planners: dict[str, str], settings: Settings, timer: Timer
 ) -> dict[str, Any]:
-    """Every Table III cell as tasks (cached per episode under OUT/teams), in two timed sweeps:
-    the paper's planners, then the co-policies on the first ``copolicy_episodes_per_cell`` of
-    the same scenarios. Task indices (which seed each episode) number the paper's planners'
-    cells first, split by split, then the co-policies', so adding a planner leaves the others'
-    episodes as they were."""
+    """Every Table III cell as tasks (cached per episode under OUT/teams), in one timed sweep
+    per group of planners: the paper's, the co-policies (on the first
+    ``copolicy_episodes_per_cell`` of the same scenarios) and the human-like settings
+    (:data:`HUMANLIKE`). Task indices (which seed each episode) number the paper's planners'
+    cells first, split by split, then the co-policies', then the human-like settings', so
+    adding a group leaves the others' episodes as they were."""
     cells: list[dict[str, Any]] = []
     by_split = {
         short: resolve_scenarios(f"data:{short}", settings.episodes_per_cell, settings.seed, data)
@@ -213,12 +224,16 @@ def _teams(
         # ground truth
         for short in SPLITS
     }
-    first = {False: 0, True: 0}
+    first = dict.fromkeys(GROUPS, 0)
     for short, split in SPLITS.items():
         scenarios, files = by_split[short]
         for planner, spec in planners.items():
-            co = planner in COPOLICIES
-            n = min(settings.copolicy_episodes_per_cell, len(scenarios)) if co else len(scenarios)
+            co = _group(planner)
+            n = (
+                min(settings.copolicy_episodes_per_cell, len(scenarios))
+                if co == COPOLICY_GROUP
+                else len(scenarios)
+            )
             for human, partner in HUMANS.items():
                 human_spec = partner or f"data:{data}/{split}"
                 cell_tasks = tasks_for(
@@ -233,20 +248,34 @@ def _teams(
                     {"maps": short, "planner": planner, "human": human, "tasks": cell_tasks}
                 )
                 first[co] += len(cell_tasks)
-    for cell in cells:  # the co-policies' indices come after all of the others'
-        if cell["planner"] in COPOLICIES:
-            cell["tasks"] = [replace(t, index=t.index + first[False]) for t in cell["tasks"]]
-    tasks: dict[bool, list[Task]] = {False: [], True: []}  # is a co-policy -> its tasks
+    # each group's indices come after those of the groups before it
+    offsets, total = {}, 0
+    for group in GROUPS:
+        offsets[group], total = total, total + first[group]
+    tasks: dict[str, list[Task]] = {g: [] for g in GROUPS}
     for cell in cells:
-        tasks[cell["planner"] in COPOLICIES] += cell["tasks"]
+        group = _group(cell["planner"])
+        cell["tasks"] = [replace(t, index=t.index + offsets[group]) for t in cell["tasks"]]
+        tasks[group] += cell["tasks"]
     results = []
-    for label, part in (("", False), (" (co-policies)", True)):
+    for group, label in GROUPS.items():
         with timer.part(f"table2/episodes{label}"):
-            results += run_sweep(tasks[part], out / "teams", workers=settings.workers)
+            results += run_sweep(tasks[group], out / "teams", workers=settings.workers)
     by_index = {r["task"]["index"]: r for r in results}
     for cell in cells:
         cell["results"] = [by_index[t.index] for t in cell.pop("tasks")]
     return {"cells": cells}
+
+
+# Groups of planners, each swept on its own (its timer label) and numbered after the ones before.
+COPOLICY_GROUP = "co-policies"
+GROUPS = {"paper": "", COPOLICY_GROUP: " (co-policies)", "human-like": " (human-like)"}
+
+
+def _group(planner: str) -> str:
+    if planner in COPOLICIES:
+        return COPOLICY_GROUP
+    return "human-like" if planner in HUMANLIKE else "paper"
 
 
 def reproduce(
@@ -299,28 +328,30 @@ def reproduce(
     with timer.part("tables2-3"):
         table3: dict[str, dict[str, Any]] = {}
         table2: dict[str, dict[str, Any]] = {}
-        runs_by_planner: dict[str, list[Episode]] = {}
+        # human family -> planner -> its runs with that family's simulated people
+        runs: dict[str, dict[str, list[Episode]]] = {"simulated": {}, "paper-human": {}}
         truths: dict[str, Episode] = {}
         for cell in teams["cells"]:
             key = f"{cell['maps']}/{cell['planner']}/{cell['human']}"
             table3[key] = aggregate(cell["results"])
-            runs = [load_episode(r["episode"]) for r in cell["results"]]
+            cell_runs = [load_episode(r["episode"]) for r in cell["results"]]
             gts = [
                 truths.setdefault(
                     r["task"]["ground_truth"], load_episode(r["task"]["ground_truth"])
                 )
                 for r in cell["results"]
             ]
-            table2[key] = trajectory_comparison(runs, gts)
-            if cell["human"] == "simulated":
-                runs_by_planner.setdefault(cell["planner"], []).extend(runs)
+            table2[key] = trajectory_comparison(cell_runs, gts)
+            if cell["human"] in runs:
+                runs[cell["human"]].setdefault(cell["planner"], []).extend(cell_runs)
     with timer.part("human-likeness"):
         human_human = [
             e for s in ("val", "test_holdout", "unseen_map") for e in load_split(data_dir, s)
         ]
-        likeness = human_likeness(human_human, runs_by_planner, seed=settings.seed)
+        likeness = human_likeness(human_human, runs["simulated"], seed=settings.seed)
+        likeness_paper = human_likeness(human_human, runs["paper-human"], seed=settings.seed)
     with timer.part("motion-judge"):
-        motion_judge = _motion_judge(data_dir, runs_by_planner)
+        motion_judge = _motion_judge(data_dir, runs["simulated"])
 
     metrics = {
         "seed": settings.seed,
@@ -342,6 +373,8 @@ def reproduce(
         "table3_task": table3,
         "table2_trajectories": table2,
         "human_likeness": likeness,
+        # the same judge and demonstrations, the runs with the paper-human family
+        "human_likeness_paper_human": likeness_paper,
         "motion_judge": motion_judge,
     }
     metrics["timings_s"] = timer.parts  # the report's own time is added after it is written

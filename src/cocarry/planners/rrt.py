@@ -40,6 +40,7 @@ from cocarry.planners.control import (
     Role,
     TeamController,
 )
+from cocarry.planners.human_timing import Hesitation
 from cocarry.planners.ompl_search import (
     DEFAULT_TEAM_SPEED,
     FRAME_BUDGET,
@@ -247,7 +248,11 @@ class DecRRT(RRTPartner):
     """Dec-RRT: plans for the table alone and pushes only its own end (module docstring).
 
     Takes the arguments of :class:`RRTPartner` and ``partner_force``: where the other end's
-    force comes from, ``"estimate"`` (from the table's motion) or ``"sensor"``.
+    force comes from, ``"estimate"`` (from the table's motion) or ``"sensor"``. ``effort``
+    scales every push (1, the default: full strength, the paper's baseline); ``hesitate=True``
+    gives the end a person's timing, a reaction time and brief idle spells at the
+    demonstrations' rates (:class:`~cocarry.planners.human_timing.Hesitation`), so the baseline
+    is not told from a person by never letting go alone.
     """
 
     name = "rrt"
@@ -258,11 +263,20 @@ class DecRRT(RRTPartner):
         rng: np.random.Generator,
         *,
         partner_force: ForceSource = "estimate",
+        effort: float = 1.0,
+        hesitate: bool = False,
         **settings: Any,
     ) -> None:
         super().__init__(role, rng, **settings)
+        if not (isinstance(effort, (int, float)) and 0 < effort <= 1):
+            raise ValueError(f"rrt option effort must be in (0, 1], got {effort!r}")
+        if not isinstance(hesitate, bool):
+            raise ValueError(f"rrt option hesitate must be true or false, got {hesitate!r}")
         self.controller = EndController(role, self.kp, partner_force, self.normalize)
         self.wants_partner_force = self.controller.wants_partner_force
+        self.effort = float(effort)
+        # its own stream, so the searches' seeds are the same with or without it
+        self.hesitation = Hesitation(rng.spawn(1)[0]) if hesitate else None
         self._tracking: _Tracking | None = None
         self.fallback_frames = 0
 
@@ -271,6 +285,8 @@ class DecRRT(RRTPartner):
         self._tracking = self._start_tracking(as_scenario(scenario))
         self.controller.reset()
         self.fallback_frames = 0
+        if self.hesitation is not None:
+            self.hesitation.reset()
 
     def act(self, obs: dict) -> np.ndarray:
         if self._tracking is None:
@@ -278,8 +294,12 @@ class DecRRT(RRTPartner):
         waypoint = self._tracking.waypoint(obs, self.rng)
         if waypoint is None:  # real time, no path yet: follow the partner, never push against it
             self.fallback_frames += 1
-            return self.controller.comply(obs)
-        return self.controller.act(obs, waypoint)
+            action = self.controller.comply(obs)
+        else:
+            action = self.effort * self.controller.act(obs, waypoint)
+        if self.hesitation is not None and self.hesitation.idle():
+            return np.zeros(2)
+        return action
 
     def close(self) -> None:
         """Stop the search thread of the episode under way (real time)."""

@@ -28,7 +28,19 @@ Every ``plan_every`` frames the planner
      the partner's share; at most full strength, less when the plan's pace needs less. The
      team then speeds up, slows and pauses as the sampled future does. ``pace_smooth_s`` > 0
      passes that target velocity through a first-order filter with that time constant, so a
-     new plan (every ``plan_every`` frames) moves it gradually.
+     new plan (every ``plan_every`` frames) moves it gradually;
+   - ``"person"``: the direction of ``"lead"``, at a person's strength: ``effort`` times the
+     ratio of the chosen future's speed ``pace_ahead_s`` ahead to the table's speed now (at
+     least :data:`PERSON_MIN_SPEED`), through a first-order filter with time constant
+     ``effort_tau_s``, within [:data:`PERSON_MIN_STRENGTH`, 1]. The model's futures carry the
+     team's present speed on, so the ratio says only whether the pair it learned from would
+     speed up or slow down here; ``effort`` sets the level. Where the model is in doubt, the
+     candidates' end points spreading wider than ``doubt_px`` (root-mean-square distance
+     from their mean, px), as before a choice of side, the strength is scaled by
+     ``doubt_px / spread``: the end holds back until the way is clearer. On top, the end has
+     a person's timing (:class:`~cocarry.planners.human_timing.Hesitation`): a reaction time
+     before its first push (``start_latency_s``) and brief idle spells (``hesitation_rate``
+     per second, ``hesitation_s`` long on average), in which it pushes nothing.
 
 Defaults and why (the measurements behind them: ``docs/experiments.md``, "VRNN planner
 defaults"):
@@ -45,6 +57,10 @@ defaults"):
   unless another candidate scores clearly better.
 - ``rotation_penalty`` 0 (off): charging turns made plans turn like people's but collided more
   in tight scenarios.
+- ``effort`` 0.7, ``effort_tau_s`` 0.3 s and ``doubt_px`` 25 (``pace="person"``): with the
+  developers' simulated people these bring the team to the demonstrations' pace and variation
+  (the candidates' spread is 15-35 px, median 20, in their runs); the timing defaults are
+  the demonstrations' own (:mod:`~cocarry.planners.human_timing`).
 
 Real time (``realtime=True``, the ``vrnn`` partner). Planning runs apart from control: ``act``
 records the pose, hands the history to a worker thread
@@ -91,12 +107,15 @@ from cocarry.planners.control import (
     TeamController,
     pose_error,
 )
+from cocarry.planners.human_timing import SPELL_RATE, SPELL_S, START_LATENCY_S, Hesitation
 from cocarry.planners.scoring import plan_deviation, score_candidates
 from cocarry.sim import geometry
 from cocarry.sim.scenario import Scenario
 
 FRAME = 1.0 / 30.0
-PACE_MODES = ("lead", "model")
+PACE_MODES = ("lead", "model", "person")
+PERSON_MIN_SPEED = 10.0  # px/s: pace "person" divides by at least this table speed
+PERSON_MIN_STRENGTH = 0.2  # pace "person": the weakest push while not idle (action units)
 # Rungs of the degradation ladder: (share of n_candidates, share of the horizon between its
 # floor, lookahead_s + max_plan_age_s, and horizon_s). Cost is about candidates x steps.
 DEGRADE_LEVELS = ((1.0, 1.0), (0.75, 1.0), (0.5, 1.0), (0.5, 0.0), (0.25, 0.0))
@@ -138,10 +157,16 @@ class PlannerConfig:
     allocation: Literal["end", "team"] = "end"  # "end": own end only; "team": co-planning share
     partner_force: ForceSource = "estimate"  # "estimate" (from the motion) or "sensor"
     normalize: Normalize = "unit"  # force normalisation (cocarry.planners.control), pace "lead"
-    pace: Literal["lead", "model"] = "lead"  # how hard to push: module docstring, step 4
+    pace: Literal["lead", "model", "person"] = "lead"  # how hard to push: docstring, step 4
     pace_tau_s: float = 0.5  # pace "model": time constant of closing the gap to the plan's speed
     pace_ahead_s: float = 1.5  # pace "model": how far ahead on the plan its velocity is read
     pace_smooth_s: float = 0.0  # pace "model": first-order filter on the target velocity; 0 off
+    effort: float = 0.7  # pace "person": strength at the model's pace [share of full strength]
+    effort_tau_s: float = 0.3  # pace "person": time constant of the strength's filter [s]
+    start_latency_s: float = START_LATENCY_S  # pace "person": mean reaction time [s]
+    hesitation_rate: float = SPELL_RATE  # pace "person": idle spells per second [1/s]
+    hesitation_s: float = SPELL_S  # pace "person": mean idle-spell length [s]
+    doubt_px: float = 25.0  # pace "person": candidates' spread above which it holds back [px]
     kp: Any = TRACKING_KP
     heading_limit: float = 0.35  # rad: the waypoint's heading error is clipped to this (docstring)
     model: str | None = (
@@ -199,6 +224,17 @@ class PlannerConfig:
             raise ValueError(
                 f"pace_tau_s must be > 0 and pace_ahead_s, pace_smooth_s >= 0, "
                 f"got {self.pace_tau_s!r}, {self.pace_ahead_s!r}, {self.pace_smooth_s!r}"
+            )
+        if not (0 < self.effort <= 1 and self.effort_tau_s > 0 and self.doubt_px > 0):
+            raise ValueError(
+                f"effort must be in (0, 1] and effort_tau_s, doubt_px > 0, "
+                f"got {self.effort!r}, {self.effort_tau_s!r}, {self.doubt_px!r}"
+            )
+        timing = ("start_latency_s", "hesitation_rate", "hesitation_s")
+        if any(getattr(self, k) < 0 for k in timing):
+            raise ValueError(
+                f"{', '.join(timing)} must be >= 0, got "
+                f"{', '.join(repr(getattr(self, k)) for k in timing)}"
             )
 
 
@@ -308,6 +344,12 @@ class VRNNPlanner:
             for share_n, share_h in (DEGRADE_LEVELS if c.degrade else DEGRADE_LEVELS[:1])
         ]
         self.diagnostics = Diagnostics()
+        # pace "person": its own stream, so the candidates' noise is the same with or without it
+        self.hesitation = (
+            Hesitation(rng.spawn(1)[0], c.start_latency_s, c.hesitation_rate, c.hesitation_s, FRAME)
+            if c.pace == "person"
+            else None
+        )
         self._scenario: Scenario | None = None
         self._worker: PlanningThread[_Cycle] | None = None
         self.warmup_ms = 0.0
@@ -327,6 +369,10 @@ class VRNNPlanner:
         self._plan: np.ndarray | None = None
         self._plan_frame = 0
         self._pace_target: np.ndarray | None = None  # pace "model": the filtered target
+        self._strength: float | None = None  # pace "person": the filtered strength
+        self._spread = 0.0  # px: the tracked cycle's candidates' spread at their horizon
+        if self.hesitation is not None:
+            self.hesitation.reset()
         self._requested = -self.config.plan_every  # frame of the last request to the worker
         self._adopted = -1  # request frame of the last plan taken from the worker
         self._level = 0
@@ -362,14 +408,19 @@ class VRNNPlanner:
             self.diagnostics.fallback_frames += 1
             action = self._comply(obs)
         else:
-            velocity = self._plan_velocity(frame) if self.config.pace == "model" else None
-            if velocity is None:
-                action = self.controller.act(obs, waypoint)
-            else:
+            pace = self.config.pace
+            velocity = self._plan_velocity(frame) if pace != "lead" else None
+            if pace == "model" and velocity is not None:
                 velocity = self._smooth_pace(velocity)
                 action = self.controller.act_pace(obs, velocity, self.config.pace_tau_s)
+            else:
+                action = self.controller.act(obs, waypoint)
             if self.config.allocation == "team":  # co-planning: apply this end's share
                 action = action[:2] if self.role == "robot" else action[2:]
+            if pace == "person" and velocity is not None:
+                action = self._person_push(obs, action, velocity)
+        if self.hesitation is not None and self.hesitation.idle():
+            action = np.zeros(2)
         # the request goes out last: the woken worker then takes the GIL after the action is made
         if self._worker is not None and frame - self._requested >= self.config.plan_every:
             self._worker.submit(frame, self._request(frame))
@@ -423,6 +474,8 @@ class VRNNPlanner:
     def _adopt(self, frame: int, cycle: _Cycle, seconds: float) -> None:
         """Track ``cycle``'s plan, planned from the history at ``frame``; move along the ladder."""
         self._plan, self._plan_frame, self._adopted = cycle.plan, frame, frame
+        ends = cycle.candidates[:, -1, :2]
+        self._spread = float(np.sqrt(ends.var(axis=0).sum()))
         period = self.config.plan_every * FRAME
         if self.config.realtime and len(self.levels) > 1:
             cost = [n * h for n, h in self.levels]
@@ -491,6 +544,22 @@ class VRNNPlanner:
                 velocity - self._pace_target
             )
         return self._pace_target
+
+    def _person_push(self, obs: dict, action: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+        """Pace "person": ``action``'s direction at a person's strength (module docstring,
+        step 4); the hesitation is applied in :meth:`act`."""
+        c = self.config
+        speed = float(np.hypot(*np.asarray(obs["table_velocity"], dtype=np.float64)[:2]))
+        target = c.effort * float(np.hypot(velocity[0], velocity[1])) / max(speed, PERSON_MIN_SPEED)
+        if self._strength is None:
+            self._strength = target
+        else:
+            self._strength += min(1.0, FRAME / c.effort_tau_s) * (target - self._strength)
+        norm = float(np.hypot(action[0], action[1]))
+        if norm < 1e-9:
+            return action
+        strength = self._strength * min(1.0, c.doubt_px / max(self._spread, 1e-9))
+        return action / norm * min(1.0, max(PERSON_MIN_STRENGTH, strength))
 
     def _comply(self, obs: dict) -> np.ndarray:
         """The fallback: push the way and as hard as the partner does (own end), or hold

@@ -23,9 +23,13 @@ map_sets: [unseen, train]
 # Who holds the robot end (blue triangle) in each condition: a partner by built-in name,
 # a 'package.module:factory' import path, or 'human' = the confederate (arrow keys or the
 # second joystick; see `study run --confederate-device`). Names are never shown on screen.
+# Options follow a '?' as in any partner spec. Both planners have a person's timing here (a
+# reaction time before the first push, brief idle spells), so neither is told from a person
+# by never letting go; the VRNN also pushes at a person's strength (pace=person). Plain
+# `vrnn` and `rrt` are the paper's planners as published.
 conditions:
-  vrnn: vrnn
-  rrt: rrt
+  vrnn: vrnn?pace=person
+  rrt: rrt?hesitate=true
   human: human
 
 # Trials played together: condition -> number of trials. Without `blocks`, every condition
