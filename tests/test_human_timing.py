@@ -131,7 +131,7 @@ def test_rrt_effort_and_hesitation():
     assert half.max() == pytest.approx(0.5)
     timed = np.hypot(*run("rrt-offline?max_checks=2000&hesitate=true").T)
     assert np.all(timed[: round(0.6 * 0.5 / FRAME)] == 0.0) and timed.max() == pytest.approx(1.0)
-    for bad in ("effort=0", "effort=2", "hesitate=3"):
+    for bad in ("effort=0", "effort=2", "effort=true", "hesitate=3"):
         with pytest.raises((ValueError, PartnerError), match=bad.split("=")[0]):
             make_partner(f"rrt-offline?{bad}", "robot", np.random.default_rng(0))
 

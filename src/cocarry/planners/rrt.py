@@ -268,7 +268,7 @@ class DecRRT(RRTPartner):
         **settings: Any,
     ) -> None:
         super().__init__(role, rng, **settings)
-        if not (isinstance(effort, (int, float)) and 0 < effort <= 1):
+        if isinstance(effort, bool) or not (isinstance(effort, (int, float)) and 0 < effort <= 1):
             raise ValueError(f"rrt option effort must be in (0, 1], got {effort!r}")
         if not isinstance(hesitate, bool):
             raise ValueError(f"rrt option hesitate must be true or false, got {hesitate!r}")

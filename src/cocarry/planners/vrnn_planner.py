@@ -58,9 +58,10 @@ defaults"):
 - ``rotation_penalty`` 0 (off): charging turns made plans turn like people's but collided more
   in tight scenarios.
 - ``effort`` 0.7, ``effort_tau_s`` 0.3 s and ``doubt_px`` 25 (``pace="person"``): with the
-  developers' simulated people these bring the team to the demonstrations' pace and variation
-  (the candidates' spread is 15-35 px, median 20, in their runs); the timing defaults are
-  the demonstrations' own (:mod:`~cocarry.planners.human_timing`).
+  developers' simulated people these bring the team closest to the demonstrations' pace and
+  variation (``doubt_px`` lies in the upper part of the candidates' usual spread, so only the
+  wider spreads hold the robot back; ``docs/experiments.md``, 2026-12-24); the timing defaults
+  are the demonstrations' own (:mod:`~cocarry.planners.human_timing`).
 
 Real time (``realtime=True``, the ``vrnn`` partner). Planning runs apart from control: ``act``
 records the pose, hands the history to a worker thread
