@@ -21,18 +21,11 @@ from pathlib import Path
 
 import pytest
 
+# the product's own /proc readers: the test checks what ros_master does with them, not them
+from cocarry.robot.twin_eval import _proc_stat, _running, _signal_node
+
 ROOT = Path(__file__).resolve().parents[1]
 ROS_COMMANDS = ("roscore", "rosmaster", "rosout")
-
-
-def _stat(pid: int) -> tuple[str, int, int] | None:
-    """State, parent pid and start time of ``pid`` (from /proc), None when there is none."""
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-    except (OSError, IndexError):
-        return None
-    return fields[0], int(fields[1]), int(fields[19])
 
 
 def _cmdline(pid: int) -> list[str]:
@@ -47,7 +40,7 @@ def _descendants(root: int) -> dict[int, int]:
     """pid -> start time of every process whose chain of parents leads to ``root``."""
     parents: dict[int, tuple[int, int]] = {}
     for entry in os.listdir("/proc"):
-        if entry.isdigit() and (stat := _stat(int(entry))) is not None:
+        if entry.isdigit() and (stat := _proc_stat(int(entry))) is not None:
             parents[int(entry)] = (stat[1], stat[2])
     found = {}
     for pid, (ppid, started) in parents.items():
@@ -80,7 +73,7 @@ def _same_home(home: str) -> dict[int, tuple[int, str]]:
     parent now is."""
     found = {}
     for entry in os.listdir("/proc"):
-        if entry.isdigit() and (stat := _stat(int(entry))) is not None:
+        if entry.isdigit() and (stat := _proc_stat(int(entry))) is not None:
             words = _cmdline(int(entry))
             names = [os.path.basename(word) for word in words[:2]]
             name = next((n for n in names if n in ROS_COMMANDS), None)
@@ -95,11 +88,6 @@ def _ros_home(pid: int) -> str | None:
         if word.startswith("__log:=") and "/log/" in word:
             return word[len("__log:=") :].rsplit("/log/", 1)[0]
     return None
-
-
-def _running(pid: int, started: int) -> bool:
-    stat = _stat(pid)
-    return stat is not None and stat[2] == started and stat[0] not in ("Z", "X")
 
 
 def _master_answers(pid: int) -> bool:
@@ -185,16 +173,4 @@ def test_sigterm_to_cocarry_twin_exits_130_and_stops_its_rosmaster(tmp_path):
             ros.update(_same_home(home))
         for pid, (t, _) in ros.items():
             if _running(pid, t):
-                _kill(pid)
-
-
-def _kill(pid: int) -> None:
-    """SIGKILL to ``pid``'s process group where it leads one (roslaunch's nodes do), else to
-    ``pid``."""
-    try:
-        if os.getpgid(pid) == pid:
-            os.killpg(pid, signal.SIGKILL)
-        else:
-            os.kill(pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
+                _signal_node(pid, signal.SIGKILL)

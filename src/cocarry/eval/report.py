@@ -12,6 +12,7 @@ import numpy as np
 from cocarry.data.episode import Episode, load_episode
 from cocarry.eval.figures import FuturesPanel, draw_map, futures_figure, plt, save_figure
 from cocarry.eval.humanlike import FEATURE_LABELS
+from cocarry.eval.reproduce import LIKENESS_KEYS
 from cocarry.io.atomic import atomic_write_text
 
 # The paper's numbers (its three tables, Sec. IV-C and IV-D), keyed like the metrics.
@@ -228,10 +229,6 @@ def _table2(metrics: dict) -> str:
         ],
         rows,
     )
-
-
-# Human family of a Table III cell -> where its runs' human-likeness lies in the metrics.
-LIKENESS_KEYS = {"simulated": "human_likeness", "paper-human": "human_likeness_paper_human"}
 
 
 def _turing(metrics: dict, key: str = "human_likeness") -> str:
@@ -633,7 +630,7 @@ The same judge and demonstrations, each planner's runs with the `paper-human` fa
 (those people move differently from the demonstrators themselves, straighter and with less
 squeeze, so every planner is easier to tell apart here; compare planners within a family):
 
-{_turing(metrics, "human_likeness_paper_human")}
+{_turing(metrics, LIKENESS_KEYS["paper-human"])}
 
 Success against human-likeness, per family: up and to the left is a planner that reaches the
 goal and moves like a person.

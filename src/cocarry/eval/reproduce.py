@@ -96,6 +96,8 @@ HUMANS: dict[str, str | None] = {
     "paper-human": "paper-human",
     "playback": None,
 }
+# Family of simulated people (a HUMANS label) -> the metrics key of its runs' human-likeness.
+LIKENESS_KEYS = {"simulated": "human_likeness", "paper-human": "human_likeness_paper_human"}
 # The motion judge's reference group: the demonstrations of both test splits.
 HUMAN_HUMAN = "human-human"
 
@@ -228,10 +230,10 @@ def _teams(
     for short, split in SPLITS.items():
         scenarios, files = by_split[short]
         for planner, spec in planners.items():
-            co = _group(planner)
+            group = _group(planner)
             n = (
                 min(settings.copolicy_episodes_per_cell, len(scenarios))
-                if co == COPOLICY_GROUP
+                if group == COPOLICY_GROUP
                 else len(scenarios)
             )
             for human, partner in HUMANS.items():
@@ -242,12 +244,12 @@ def _teams(
                     human_spec,
                     settings.seed,
                     ground_truth=files[:n],
-                    first_index=first[co],
+                    first_index=first[group],
                 )
                 cells.append(
                     {"maps": short, "planner": planner, "human": human, "tasks": cell_tasks}
                 )
-                first[co] += len(cell_tasks)
+                first[group] += len(cell_tasks)
     # each group's indices come after those of the groups before it
     offsets, total = {}, 0
     for group in GROUPS:
@@ -329,7 +331,7 @@ def reproduce(
         table3: dict[str, dict[str, Any]] = {}
         table2: dict[str, dict[str, Any]] = {}
         # human family -> planner -> its runs with that family's simulated people
-        runs: dict[str, dict[str, list[Episode]]] = {"simulated": {}, "paper-human": {}}
+        runs: dict[str, dict[str, list[Episode]]] = {family: {} for family in LIKENESS_KEYS}
         truths: dict[str, Episode] = {}
         for cell in teams["cells"]:
             key = f"{cell['maps']}/{cell['planner']}/{cell['human']}"
@@ -348,8 +350,10 @@ def reproduce(
         human_human = [
             e for s in ("val", "test_holdout", "unseen_map") for e in load_split(data_dir, s)
         ]
-        likeness = human_likeness(human_human, runs["simulated"], seed=settings.seed)
-        likeness_paper = human_likeness(human_human, runs["paper-human"], seed=settings.seed)
+        likeness = {
+            key: human_likeness(human_human, runs[family], seed=settings.seed)
+            for family, key in LIKENESS_KEYS.items()
+        }
     with timer.part("motion-judge"):
         motion_judge = _motion_judge(data_dir, runs["simulated"])
 
@@ -372,9 +376,8 @@ def reproduce(
         "table1_plans": tables1,
         "table3_task": table3,
         "table2_trajectories": table2,
-        "human_likeness": likeness,
-        # the same judge and demonstrations, the runs with the paper-human family
-        "human_likeness_paper_human": likeness_paper,
+        # the judge against the same demonstrations, once per family of simulated people
+        **likeness,
         "motion_judge": motion_judge,
     }
     metrics["timings_s"] = timer.parts  # the report's own time is added after it is written

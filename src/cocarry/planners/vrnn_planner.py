@@ -475,8 +475,9 @@ class VRNNPlanner:
     def _adopt(self, frame: int, cycle: _Cycle, seconds: float) -> None:
         """Track ``cycle``'s plan, planned from the history at ``frame``; move along the ladder."""
         self._plan, self._plan_frame, self._adopted = cycle.plan, frame, frame
-        ends = cycle.candidates[:, -1, :2]
-        self._spread = float(np.sqrt(ends.var(axis=0).sum()))
+        if self.config.pace == "person":  # the doubt rule reads it (module docstring, step 4)
+            ends = cycle.candidates[:, -1, :2]
+            self._spread = float(np.sqrt(ends.var(axis=0).sum()))
         period = self.config.plan_every * FRAME
         if self.config.realtime and len(self.levels) > 1:
             cost = [n * h for n, h in self.levels]
