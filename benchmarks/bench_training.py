@@ -8,7 +8,10 @@ architecture on synthetic windows (the cost does not depend on the values):
 - ``bs64_shards2``: batch 64 in two shards on two threads (the default ``shards: 2``, see
   :func:`cocarry.models.training.batch_gradient`): what ``cocarry train`` runs;
 - ``bs128_torch2``: batch 128, one shard, torch's two intra-op threads;
-- ``bs128_shards2``, ``bs256_shards2``: larger batches in two shards.
+- ``bs128_shards2``, ``bs256_shards2``: larger batches in two shards;
+- ``bs64_shards2_rollout``: as ``bs64_shards2`` with the free-running error weighted
+  (``rollout_weight`` > 0: the preset ``rollout``), whose 90-step rollouts autograd
+  differentiates.
 
 ``ms_per_window`` is the median step time over the batch size; ``epoch_s_default_data`` what
 that makes one epoch of the default dataset's 4250 training windows (validation not counted).
@@ -17,6 +20,8 @@ The machine may be shared: repeat, look at the medians.
 Measured on this project's 2-core machine with the numba recurrence
 (:mod:`cocarry.models.bptt`), against autograd through the same loop before it:
 bs64_1thread 3.5 ms per window (7.1 before), bs64_shards2 1.9 (6.6), bs128_shards2 1.8 (4.2).
+With the free-running error (2026-12-24, same machine, one run): bs64_shards2 0.66 ms per
+window, bs64_shards2_rollout 3.05 (the preset ``rollout``'s 8 epochs took 2 min 20 s).
 Targets: bs64_shards2 at most 2.5 ms per window (an epoch of the default dataset in about
 10 s, so that the ``fast`` preset's 56 epochs fit in 10 minutes with validation).
 
@@ -33,35 +38,66 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import torch
 
-from cocarry.models.training import batch_gradient
-from cocarry.models.vrnn import VRNN, VRNNConfig
+from cocarry.models.training import Batch, batch_gradient
+from cocarry.models.training_config import TrainConfig
+from cocarry.models.vrnn import VRNN
 
 DEFAULT_TRAIN_WINDOWS = 4250
-VARIANTS = {  # name: (batch size, shards, torch intra-op threads)
-    "bs64_1thread": (64, 1, 1),
-    "bs64_shards2": (64, 2, 1),
-    "bs128_torch2": (128, 1, 2),
-    "bs128_shards2": (128, 2, 1),
-    "bs256_shards2": (256, 2, 1),
+VARIANTS = {  # name: (batch size, shards, torch intra-op threads, free-running error)
+    "bs64_1thread": (64, 1, 1, False),
+    "bs64_shards2": (64, 2, 1, False),
+    "bs128_torch2": (128, 1, 2, False),
+    "bs128_shards2": (128, 2, 1, False),
+    "bs256_shards2": (256, 2, 1, False),
+    "bs64_shards2_rollout": (64, 2, 1, True),
 }
 
 
-def time_steps(batch: int, shards: int, threads: int, repeats: int) -> dict[str, float]:
+def rollout_inputs(batch: int, config: TrainConfig) -> dict[str, torch.Tensor]:
+    """Poses of a straight carry at 1 px per frame and a scene of three obstacles per window
+    (the rollout's cost does not depend on them either)."""
+    steps = torch.arange(config.model.length + 1, dtype=torch.float32)
+    poses = torch.stack(
+        [240 + steps, torch.full_like(steps, 300.0), torch.full_like(steps, 3.14)], -1
+    )
+    obstacles = torch.tensor([[600.0, 300.0], [400.0, 200.0], [800.0, 420.0]])
+    return {
+        "poses": poses.expand(batch, -1, -1).contiguous(),
+        "goal": torch.tensor([960.0, 300.0]).expand(batch, -1).contiguous(),
+        "obstacles": obstacles.expand(batch, -1, -1).contiguous(),
+    }
+
+
+def time_steps(
+    batch: int, shards: int, threads: int, rollout: bool, repeats: int
+) -> dict[str, float]:
     torch.set_num_threads(threads)
     torch.manual_seed(0)
-    config = VRNNConfig()
-    net = VRNN(config)
+    config = TrainConfig(
+        recon_weight=40.0, batch_size=batch, shards=shards, rollout_weight=float(rollout)
+    )
+    net = VRNN(config.model)
     params = list(net.parameters())
     opt = torch.optim.Adam(params, lr=1e-3)
     gen = torch.Generator().manual_seed(0)
-    x = torch.randn((batch, config.length, config.x_dim), generator=gen)
-    mask = torch.ones((batch, config.length))
+    x = torch.randn((batch, config.model.length, config.model.x_dim), generator=gen)
+    mask = torch.ones((batch, config.model.length))
     times = []
     with ThreadPoolExecutor(shards) as pool:
         for i in range(repeats + 1):  # the first step warms up
-            noise = torch.randn((batch, config.length, config.z_dim), generator=gen)
+            noise = torch.randn((batch, config.model.length, config.model.z_dim), generator=gen)
+            b = Batch(x, mask, noise)
+            if rollout:
+                free = config.model.length - config.model.history
+                b = Batch(
+                    x,
+                    mask,
+                    noise,
+                    torch.randn((batch, free, config.model.z_dim), generator=gen),
+                    **rollout_inputs(batch, config),
+                )
             t0 = time.perf_counter()
-            _, _, grads = batch_gradient(net, params, x, mask, noise, 40.0, 1.0, pool, shards)
+            _, _, _, grads = batch_gradient(net, params, b, config, 1.0, pool)
             for p, g in zip(params, grads, strict=True):
                 p.grad = g
             torch.nn.utils.clip_grad_norm_(params, 1.0)
@@ -73,6 +109,7 @@ def time_steps(batch: int, shards: int, threads: int, repeats: int) -> dict[str,
         "batch": batch,
         "shards": shards,
         "torch_threads": threads,
+        "rollout": rollout,
         "step_ms": step_ms,
         "ms_per_window": step_ms / batch,
         "epoch_s_default_data": step_ms / batch * DEFAULT_TRAIN_WINDOWS / 1e3,
@@ -94,10 +131,10 @@ def main() -> None:
     if args.json:
         print(json.dumps(rows, indent=2))
         return
-    print(f"{'variant':16s} {'step ms':>8s} {'ms/window':>10s} {'epoch s':>8s} {'speed-up':>9s}")
+    print(f"{'variant':22s} {'step ms':>8s} {'ms/window':>10s} {'epoch s':>8s} {'speed-up':>9s}")
     for name, row in rows.items():
         print(
-            f"{name:16s} {row['step_ms']:8.0f} {row['ms_per_window']:10.2f} "
+            f"{name:22s} {row['step_ms']:8.0f} {row['ms_per_window']:10.2f} "
             f"{row['epoch_s_default_data']:8.1f} {row['speedup']:8.2f}x"
         )
 

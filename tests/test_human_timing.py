@@ -75,7 +75,9 @@ def person_run(model: MotionModel, seed: int, **options) -> np.ndarray:
 
 
 def test_pace_person_reacts_late_pushes_below_full_strength_and_hesitates(random_model):
-    person = person_run(random_model, 4, pace="person", start_latency_s=0.5, hesitation_rate=0.5)
+    person = person_run(
+        random_model, 4, pace="person", effort=0.6, start_latency_s=0.5, hesitation_rate=0.5
+    )
     lead = person_run(random_model, 4)
     strength = np.hypot(person[:, 0], person[:, 1])
     assert np.all(strength[: round(0.6 * 0.5 / FRAME)] == 0.0)  # the reaction time
@@ -142,7 +144,12 @@ def test_pace_person_holds_back_where_the_candidates_spread(random_model):
 
     def strength(spread: float) -> float:
         cfg = PlannerConfig(
-            realtime=False, pace="person", start_latency_s=0.0, hesitation_rate=0.0, doubt_px=25.0
+            realtime=False,
+            pace="person",
+            effort=0.7,
+            start_latency_s=0.0,
+            hesitation_rate=0.0,
+            doubt_px=25.0,
         )
         planner = VRNNPlanner("robot", np.random.default_rng(0), cfg, model=random_model)
         k = random_model.frame_skip

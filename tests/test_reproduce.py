@@ -175,11 +175,10 @@ def _without_timings(tree):
     return tree
 
 
-def test_reproduce_train_uses_the_fast_preset_with_the_seed_and_epoch_overrides(
-    tmp_path, monkeypatch
-):
-    """--train must fit a laptop: the 10-minute ``fast`` schedule, not the paper's 200 epochs.
-    (The run stops right after the training call; the pipeline itself is tested above.)"""
+def test_reproduce_train_uses_the_fast_preset_then_fine_tunes_it(tmp_path, monkeypatch):
+    """--train must fit a laptop: the 10-minute ``fast`` schedule, not the paper's 200 epochs,
+    then the ``rollout`` fine-tuning from that run, as the shipped model was made. (The run
+    stops right after the second training call; the pipeline itself is tested above.)"""
     import cocarry.eval.reproduce as reproduce
     import cocarry.models.training as training
     from cocarry.models.training_config import load_config
@@ -187,11 +186,12 @@ def test_reproduce_train_uses_the_fast_preset_with_the_seed_and_epoch_overrides(
     class Stop(Exception):
         pass
 
-    seen = {}
+    calls = []
 
     def fake_train(data_dir, run_dir, config=None, *, overrides=None, **kw):
-        seen.update(config=config, overrides=overrides, run_dir=run_dir)
-        raise Stop
+        calls.append((run_dir, config, overrides))
+        if len(calls) == 2:
+            raise Stop
 
     monkeypatch.setattr(reproduce, "build_dataset", lambda *a, **k: {})
     monkeypatch.setattr(training, "train", fake_train)
@@ -199,5 +199,11 @@ def test_reproduce_train_uses_the_fast_preset_with_the_seed_and_epoch_overrides(
         reproduce.reproduce(
             tmp_path, settings=reproduce.Settings.make(True, train=True, seed=3), progress=False
         )
-    assert seen["config"] == load_config("fast")
-    assert seen["overrides"] == {"seed": 3, "epochs": 2} and seen["run_dir"] == tmp_path / "train"
+    assert calls == [
+        (tmp_path / "train", load_config("fast"), {"seed": 3, "epochs": 2}),
+        (
+            tmp_path / "finetune",
+            load_config("rollout"),
+            {"seed": 3, "epochs": 1, "init": str(tmp_path / "train")},
+        ),
+    ]

@@ -20,7 +20,7 @@ import yaml
 from _motion_helpers import carry_episode, write_dataset
 from cocarry.models import features as feat
 from cocarry.models.checkpoint import load_model, read_checkpoint
-from cocarry.models.training import batch_gradient, beta_at, train
+from cocarry.models.training import Batch, batch_gradient, beta_at, train
 from cocarry.models.training_config import TrainConfig, config_yaml, load_config, presets
 from cocarry.models.vrnn import VRNN, VRNNConfig
 from cocarry.models.windows import cut_windows, fit_normalization, window_starts
@@ -133,6 +133,8 @@ def test_packaged_preset_loads_by_name_and_a_missing_file_names_the_presets(tmp_
         ("model:\n  residual: 1\n", "'residual' must be true or false"),
         ("lr_schedule: step\n", "'lr_schedule' must be 'plateau' or 'cosine'"),
         ("lr_floor: 0\n", "'lr_floor' must be a number in \\(0, 1\\]"),
+        ("rollout_weight: -1\n", "'rollout_weight' must be a number in \\[0, inf\\)"),
+        ("init: 3\n", "'init' must be a checkpoint path or name"),
     ],
 )
 def test_bad_config_is_rejected_with_its_field(tmp_path, text, message):
@@ -150,18 +152,28 @@ def test_beta_schedule_is_cyclic_linear():
 # ----------------------------------------------------------------------------- learning
 
 
-def test_loss_decreases_on_a_tiny_dataset():
+def _elbo_loss(net: VRNN, w, gen: torch.Generator) -> torch.Tensor:
+    x, mask = torch.from_numpy(w.x), torch.from_numpy(w.mask)
+    recon, kl = net.elbo_terms(x, mask, torch.randn((len(x), 20, 6), generator=gen))
+    return (recon.sum() + 0.1 * kl.sum()) / mask.sum()
+
+
+def _free_running_loss(net: VRNN, w, gen: torch.Generator) -> torch.Tensor:
+    args = [torch.from_numpy(a) for a in (w.x, w.poses, w.goal, w.obstacles, w.mask)]
+    return net.rollout_terms(*args, torch.randn((len(w), 15, 6), generator=gen)).mean()
+
+
+@pytest.mark.parametrize("loss_of", [_elbo_loss, _free_running_loss], ids=["elbo", "rollout"])
+def test_loss_decreases_on_a_tiny_dataset(loss_of):
     w = cut_windows([carry_episode(i, 60) for i in range(4)], length=20, stride=10)
     torch.manual_seed(0)
     net = VRNN(VRNNConfig(embed_hidden=16, coder_hidden=32, rnn_hidden=16, history=5, length=20))
     net.set_normalization(**fit_normalization(w))
     opt = torch.optim.Adam(net.parameters(), lr=3e-3)
-    x, mask = torch.from_numpy(w.x), torch.from_numpy(w.mask)
     gen = torch.Generator().manual_seed(0)
     losses = []
     for _ in range(40):
-        recon, kl = net.elbo_terms(x, mask, torch.randn((len(x), 20, 6), generator=gen))
-        loss = (recon.sum() + 0.1 * kl.sum()) / mask.sum()
+        loss = loss_of(net, w, gen)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -181,8 +193,10 @@ def test_batch_gradient_on_shards_is_the_whole_batch_gradient(shards):
     noise = torch.randn((len(x), 20, 6), generator=torch.Generator().manual_seed(0))
     recon, kl = net.elbo_terms(x, mask, noise)
     ((10.0 * recon.sum() + 0.3 * kl.sum()) / mask.sum()).backward()
+    config = TrainConfig(model=net.config, recon_weight=10.0, shards=shards)
     with ThreadPoolExecutor(shards) as pool:
-        r, k, grads = batch_gradient(net, params, x, mask, noise, 10.0, 0.3, pool, shards)
+        r, k, e, grads = batch_gradient(net, params, Batch(x, mask, noise), config, 0.3, pool)
+    assert e == 0.0
     recon, kl = recon.detach(), kl.detach()
     assert (r, k) == (
         pytest.approx(float(recon.sum()), rel=1e-5),
@@ -264,12 +278,14 @@ def test_cosine_schedule_decays_per_batch_to_its_floor(dataset, tmp_path):
     assert history[-1]["lr"] == pytest.approx(1e-3) and summary["epochs"] == 3
 
 
-@pytest.mark.parametrize("schedule", ["plateau", "cosine"])
-def test_resume_after_kill_reproduces_the_uninterrupted_run(dataset, tmp_path, schedule):
+@pytest.mark.parametrize(
+    "changes",
+    [{"lr_schedule": "plateau"}, {"lr_schedule": "cosine"}, {"rollout_weight": 1.0}],
+    ids=["plateau", "cosine", "rollout"],
+)
+def test_resume_after_kill_reproduces_the_uninterrupted_run(dataset, tmp_path, changes):
     config = tmp_path / "tiny.yaml"
-    config.write_text(
-        yaml.safe_dump({**TINY, "epochs": 5, "figure_every": 0, "lr_schedule": schedule})
-    )
+    config.write_text(yaml.safe_dump({**TINY, "epochs": 5, "figure_every": 0, **changes}))
     base = ["train", "--data", str(dataset), "--config", str(config), "--quiet"]
     subprocess.run(
         _cli(*base, "--out", str(tmp_path / "full")), check=True, env=_env(), capture_output=True
@@ -307,7 +323,29 @@ def test_resume_after_kill_reproduces_the_uninterrupted_run(dataset, tmp_path, s
     full = json.loads((tmp_path / "full" / "history.json").read_text())
     resumed = json.loads(history.read_text())
     keys = ("epoch", "step", "train_loss", "train_kl", "val_loss", "val_ade_px", "beta", "lr")
+    if "rollout_weight" in changes:
+        keys += ("train_rollout", "val_rollout")
     assert [[r[k] for k in keys] for r in resumed] == [[r[k] for k in keys] for r in full]
+
+
+def test_fine_tuning_starts_from_the_checkpoint_it_names(dataset, tmp_path):
+    train(dataset, tmp_path / "base", tiny_config(epochs=2), progress=False, log=lambda s: None)
+    base = tmp_path / "base" / "best.pt"
+    # with a vanishing learning rate the weights and standardisation stay the checkpoint's
+    still = tiny_config(init=str(base), epochs=1, lr=1e-12, rollout_weight=1.0)
+    train(dataset, tmp_path / "still", still, progress=False, log=lambda s: None)
+    sd_base, sd_still = (
+        read_checkpoint(p)["state_dict"] for p in (base, tmp_path / "still" / "best.pt")
+    )
+    assert all(torch.allclose(sd_base[k], sd_still[k], atol=1e-6) for k in sd_base)
+    (record,) = json.loads((tmp_path / "still" / "history.json").read_text())
+    assert record["val_rollout"] > 0 and record["train_rollout"] > 0
+    assert record["val_loss"] > record["val_recon"] + record["val_kl"]  # the error counts
+    with pytest.raises(ValueError, match="rnn_hidden"):
+        other = {**TINY["model"], "rnn_hidden": 8}
+        train(dataset, tmp_path / "x", tiny_config(init=str(base), model=other), progress=False)
+    with pytest.raises(ValueError, match="config .init.: .*no such checkpoint file"):
+        train(dataset, tmp_path / "y", tiny_config(init=str(tmp_path / "nope.pt")), progress=False)
 
 
 def test_train_and_eval_plans_command_lines(dataset, tmp_path, capsys):

@@ -278,6 +278,88 @@ def test_held_latents_spread_the_shipped_models_futures_wider():
     assert spread(0.9) > 2.0 * spread(0.0)
 
 
+def test_free_run_of_a_batch_of_scenes_equals_one_scene_at_a_time():
+    net = random_model().net
+    scenes = [  # goal, obstacles: two obstacles, none, one
+        ([960.0, 180.0], [[480.0, 300.0], [700.0, 100.0]]),
+        ([900.0, 420.0], []),
+        ([300.0, 200.0], [[500.0, 250.0]]),
+    ]
+    gen = torch.Generator().manual_seed(0)
+    h = [torch.randn(3, SMALL.rnn_hidden, generator=gen) for _ in range(SMALL.rnn_layers)]
+    th = torch.tensor([3.14, 0.3, 5.0])
+    state = torch.cat(
+        [
+            torch.tensor([[240.0, 300.0], [250.0, 310.0], [600.0, 200.0]]),
+            th.cos()[:, None],
+            th.sin()[:, None],
+            torch.randn(3, 4, generator=gen),
+        ],
+        -1,
+    )
+    noise = torch.randn(3, 7, SMALL.z_dim, generator=gen)
+    goal = torch.tensor([g for g, _ in scenes])
+    obstacles = torch.full((3, 2, 2), math.inf)
+    for i, (_, obs) in enumerate(scenes):
+        obstacles[i, : len(obs)] = torch.tensor(obs).reshape(-1, 2)
+    with torch.no_grad():
+        batched = net.free_run(h, state, goal, obstacles, noise)
+        for i, (g, obs) in enumerate(scenes):
+            one = net.free_run(
+                [h_l[i : i + 1] for h_l in h],
+                state[i : i + 1],
+                torch.tensor(g),
+                torch.tensor(obs).reshape(-1, 2),
+                noise[i : i + 1],
+            )
+            assert torch.allclose(batched[i : i + 1], one, atol=1e-4)
+
+
+def test_free_running_error_is_the_prediction_paths_error():
+    """rollout_terms against futures from the fast inference path (numba, its own feature
+    code) of the same model, with the heading held (its decoded change set to 0) so that the
+    (cos, sin) the loss reads and the poses the planner reads agree exactly."""
+    model = random_model()
+    with torch.no_grad():
+        model.net.dec_out.weight[2:4] = 0.0
+        model.net.dec_out.bias[2:4] = 0.0
+        model.net.y_mean[2:4] = 0.0
+    model = MotionModel(model.net)  # refold the fast path's weights
+    ep = carry_episode(3, 60)
+    cfg = model.config
+    poses = ep.poses[10 : 10 + cfg.length + 1]
+    noise = model.noise(1, cfg.length - cfg.history, rng=4)
+    hist = poses[: cfg.history + 1].copy()
+    hist[:, 2] = poses[cfg.history, 2]  # the heading the rollout keeps, from the start
+    poses = np.concatenate([hist, poses[cfg.history + 1 :]])
+    x = torch.tensor(feat.step_features(poses, ep.scenario), dtype=torch.float32)[None]
+    future = model.rollout(hist, ep.scenario, 1, cfg.length - cfg.history, noise=noise)[0]
+
+    def cs(p):
+        return np.concatenate([p[:, :2], np.cos(p[:, 2:3]), np.sin(p[:, 2:3])], 1)
+
+    truth = cs(poses[cfg.history :])
+    pred = np.concatenate([truth[:1], cs(future)])
+    std = model.net.x_std[:4].numpy()
+    changes = (((np.diff(pred, axis=0) - np.diff(truth, axis=0)) / std) ** 2).sum()
+    position = (((pred[1:, :2] - truth[1:, :2]) / 10.0) ** 2).sum()
+    want = changes + position
+    assert min(changes, position) > 0.01 * want  # both terms count
+    obstacles = torch.tensor(ep.scenario.obstacles, dtype=torch.float32)[None]
+    args = (
+        torch.tensor(poses, dtype=torch.float32)[None],
+        torch.tensor(ep.scenario.goal, dtype=torch.float32)[None],
+        obstacles,
+    )
+    with torch.no_grad():
+        got = model.net.rollout_terms(x, *args, torch.ones(1, cfg.length), torch.from_numpy(noise))
+        padded = torch.ones(1, cfg.length)
+        padded[0, -1] = 0.0
+        none = model.net.rollout_terms(x, *args, padded, torch.from_numpy(noise))
+    assert float(got[0]) == pytest.approx(want, rel=1e-3)
+    assert float(none[0]) == 0.0  # a padded window has no free-running error
+
+
 def test_checkpoint_round_trip(tmp_path):
     model = random_model()
     save_model(tmp_path / "best.pt", model.net, {"note": "test"})

@@ -3,9 +3,10 @@
 Steps (each timed, each writing JSON under ``OUT``):
 
 1. the default synthetic dataset (built, or resumed, in ``--data``; ``OUT/dataset`` by default),
-2. the motion model: the checkpoint shipped with cocarry, or one trained now (``--train``,
-   with the ``fast`` preset of :mod:`cocarry.models.training_config`, meant to take at most 10
-   minutes on 2 cores),
+2. the motion model: the checkpoint shipped with cocarry, or one trained now (``--train``:
+   the ``fast`` preset of :mod:`cocarry.models.training_config`, meant to take at most 10
+   minutes on 2 cores, then fine-tuned on its free-running error with the ``rollout`` preset,
+   about 2.5 minutes more, as the shipped model was),
 3. Table I: plans against ground truth (no human in the loop), centralized RRT vs VRNN (the
    shipped model, and the paper's own model as ``VRNN-paper``, each beside an RRT scored at
    its frame step) vs the joint co-policies (``Diffusion``, ``Diffusion-H`` and ``BC``, the
@@ -118,7 +119,8 @@ class Settings:
     copolicy_plan_samples: int = 4
     copolicy_start_every: int = 300
     copolicy_episodes_per_cell: int = 5  # Table III: their episodes take 10 plans per second
-    train_epochs: int | None = None
+    train_epochs: int | None = None  # --train: the fast preset's epochs (None: the preset's)
+    finetune_epochs: int | None = None  # --train: the rollout preset's epochs (None: its own)
 
     @classmethod
     def make(cls, quick: bool = False, **kw: Any) -> Settings:
@@ -132,6 +134,7 @@ class Settings:
                 "copolicy_start_every": 600,
                 "copolicy_episodes_per_cell": 2,
                 "train_epochs": 2,
+                "finetune_epochs": 1,
                 **given,
             }
         return cls(quick=quick, **given)
@@ -310,17 +313,25 @@ def reproduce(
         from cocarry.models.training_config import load_config
 
         with timer.part("training"):
-            overrides = {"seed": settings.seed, "epochs": settings.train_epochs}
-            train(
-                data_dir,
-                out / "train",
-                load_config("fast"),
-                overrides=overrides,
-                resume=(out / "train" / "last.pt").exists(),
-                progress=progress,
-                figure=training_futures_figure,
+            stages = (  # run directory, preset, overrides
+                ("train", "fast", {"epochs": settings.train_epochs}),
+                (
+                    "finetune",
+                    "rollout",
+                    {"epochs": settings.finetune_epochs, "init": str(out / "train")},
+                ),
             )
-        model = str(out / "train")
+            for run, preset, changes in stages:
+                train(
+                    data_dir,
+                    out / run,
+                    load_config(preset),
+                    overrides={"seed": settings.seed, **changes},
+                    resume=(out / run / "last.pt").exists(),
+                    progress=progress,
+                    figure=training_futures_figure,
+                )
+        model = str(out / "finetune")
     motion = load_model(model)
     planners = _model_spec(model, PLANNERS)
 

@@ -236,6 +236,28 @@ def resolve(path: str | os.PathLike[str]) -> Path:
     return p
 
 
+def _file(path: str | os.PathLike[str] | None, stack: ExitStack) -> tuple[Path, str | None]:
+    """The checkpoint file behind ``path`` (a file, run directory or :data:`BUILTIN` name;
+    None is ``default``) and the built-in name, if it is one."""
+    if path is not None and str(path) not in BUILTIN:
+        return resolve(path), None
+    name = "default" if path is None else str(path)
+    file = stack.enter_context(resources.as_file(default_checkpoint(name)))
+    if not Path(file).is_file():
+        raise CheckpointError(f"{file}: the {name!r} checkpoint is missing from this installation")
+    return Path(file), name
+
+
+def load_net(
+    path: str | os.PathLike[str], expect: Mapping[str, Any] | None = None
+) -> tuple[VRNN, dict[str, Any]]:
+    """The network (cocarry's own architecture) and meta of ``path``, as :func:`load_model`
+    finds it; ``expect``: config values it must have (training from it needs all of them)."""
+    with ExitStack() as stack:
+        file, _ = _file(path, stack)
+        return build_net(read_checkpoint(file), str(file), expect)
+
+
 def load_model(
     path: str | os.PathLike[str] | None = None,
     *,
@@ -245,17 +267,8 @@ def load_model(
     """The motion model in ``path`` (file or run directory, or a :data:`BUILTIN` name); None
     loads the default checkpoint shipped with cocarry. ``expect``: config values the caller
     relies on (mismatch -> error)."""
-    name: str | None = None  # the BUILTIN name, if path is one
     with ExitStack() as stack:
-        if path is not None and str(path) not in BUILTIN:
-            file = resolve(path)
-        else:
-            name = "default" if path is None else str(path)
-            file = stack.enter_context(resources.as_file(default_checkpoint(name)))
-            if not Path(file).is_file():
-                raise CheckpointError(
-                    f"{file}: the {name!r} checkpoint is missing from this installation"
-                )
+        file, name = _file(path, stack)
         model = build_model(read_checkpoint(file), str(file), expect, threads)
     model.meta.setdefault("checkpoint", str(file))
     if name:

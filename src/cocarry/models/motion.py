@@ -190,13 +190,16 @@ class MotionModel:
             [torch.tensor([poses[-1, 0], poses[-1, 1], np.cos(th), np.sin(th)]), change.double()]
         )
         state = state.float()[None]
-        out = self.net.rollout(
-            [h_l.expand(len(eps), -1) for h_l in h],
-            state.expand(len(eps), -1),
-            torch.as_tensor(scenario.goal, dtype=torch.float32),
-            torch.as_tensor(scenario.obstacles, dtype=torch.float32).reshape(-1, 2),
-            eps,
-        )
+        with torch.no_grad():
+            out = self.net.poses(
+                self.net.free_run(
+                    [h_l.expand(len(eps), -1) for h_l in h],
+                    state.expand(len(eps), -1),
+                    torch.as_tensor(scenario.goal, dtype=torch.float32),
+                    torch.as_tensor(scenario.obstacles, dtype=torch.float32).reshape(-1, 2),
+                    eps,
+                )
+            )
         return out.double().numpy()
 
     def incremental(self, scenario: Scenario) -> IncrementalState:

@@ -29,6 +29,17 @@ it drives the learning-rate plateau schedule, early stopping and the choice of `
 epochs at lr 4e-3 with ``recon_weight: 40``, meant to reach the default dataset's validation
 plateau within 10 minutes on 2 cores. The defaults stay the paper's.
 
+Free-running error. The ELBO teaches the model one step at a time from the true history; in a
+rollout its own predictions are its history, and a small bias of the predicted change adds up
+over the horizon. With ``rollout_weight`` > 0 each batch also rolls every full window out from
+its first H steps as prediction does (:meth:`~cocarry.models.vrnn.VRNN.rollout_terms`: the
+paper's recurrence, in which predictions replace the inputs after H steps) and adds that
+weight times the error per predicted step, also to the validation loss; autograd
+differentiates it, and a step takes about 4.5 times as long (``benchmarks/bench_training.py``).
+``init`` starts from a checkpoint's weights and standardisation instead of fresh ones. The
+preset ``rollout`` fine-tunes the shipped model that way, and the shipped model is its result
+on the default dataset (what it changed: ``docs/experiments.md``).
+
 Throughput. The recurrence runs in numba kernels with a hand-written backward pass
 (:mod:`cocarry.models.bptt`), and each batch in ``shards`` parts on as many threads
 (:func:`batch_gradient`); ``benchmarks/bench_training.py`` times a step.
@@ -65,6 +76,8 @@ from cocarry.io.atomic import atomic_write_text
 from cocarry.models.checkpoint import (
     BEST,
     LAST,
+    CheckpointError,
+    load_net,
     model_payload,
     read_training_state,
     save_model,
@@ -73,7 +86,7 @@ from cocarry.models.checkpoint import (
 from cocarry.models.config_fields import resumed
 from cocarry.models.motion import MotionModel
 from cocarry.models.training_config import TrainConfig, config_yaml
-from cocarry.models.vrnn import VRNN
+from cocarry.models.vrnn import VRNN, VRNNConfig
 from cocarry.models.windows import Windows, cut_windows, fit_normalization
 
 TRAIN_FORMAT = "cocarry-vrnn-train"
@@ -138,46 +151,40 @@ def _exact_sum(values: torch.Tensor) -> float:
     return math.fsum(values.detach().reshape(-1).tolist())
 
 
-def _on_shards(
-    pool: ThreadPoolExecutor, fn: Callable[..., Any], shards: int, *tensors: torch.Tensor
-) -> list[Any]:
-    """``fn`` on each of up to ``shards`` row-slices of the tensors, in parallel threads (the
-    recurrence's kernels and torch's ops release the GIL), results in slice order so that
-    summing them is deterministic."""
-    return list(pool.map(fn, *(t.chunk(shards) for t in tensors)))
-
-
 def validation_loss(
     net: VRNN,
     windows: Windows,
-    batch_size: int,
+    config: TrainConfig,
     seed: int,
-    recon_weight: float = 1.0,
     pool: ThreadPoolExecutor | None = None,
-    shards: int = 1,
 ) -> dict[str, float]:
-    """Negative ELBO (beta = 1) per real step on fixed noise, and its two parts (the
-    reconstruction already weighted)."""
+    """The training loss with beta = 1 on fixed noise from ``seed``: the negative ELBO per
+    real step plus, when weighted, the free-running error per predicted step; and its parts
+    (the reconstruction already weighted, the free-running error not)."""
     gen = torch.Generator().manual_seed(seed)
+    rollout = config.rollout_weight > 0
 
-    def sums(x: torch.Tensor, mask: torch.Tensor, noise: torch.Tensor) -> tuple[float, float]:
+    def sums(b: Batch) -> tuple[float, float, float]:
         with torch.no_grad():  # grad mode is per thread: the pool's threads need it set
-            r, k = net.elbo_terms(x, mask, noise)
-        return _exact_sum(r), _exact_sum(k)
+            r, k = net.elbo_terms(b.x, b.mask, b.noise)
+            err = b.rollout_error(net)
+        return _exact_sum(r), _exact_sum(k), 0.0 if err is None else _exact_sum(err)
 
-    recon = kl = steps = 0.0
-    for idx in _batches(len(windows), batch_size):
-        x, mask = torch.from_numpy(windows.x[idx]), torch.from_numpy(windows.mask[idx])
-        noise = torch.randn((len(idx), x.shape[1], net.config.z_dim), generator=gen)
-        parts = (
-            _on_shards(pool, sums, shards, x, mask, noise)
-            if pool is not None
-            else [sums(x, mask, noise)]
-        )
-        for r, k in parts:
-            recon, kl = recon + recon_weight * r, kl + k
-        steps += float(mask.sum())
-    return {"loss": (recon + kl) / steps, "recon": recon / steps, "kl": kl / steps}
+    recon = kl = steps = free = predicted = 0.0
+    for idx in _batches(len(windows), config.batch_size):
+        batch = Batch.draw(windows, idx, config.model, gen, rollout)
+        shards = batch.shards(config.shards) if pool is not None else [batch]
+        for r, k, e in pool.map(sums, shards) if pool is not None else map(sums, shards):
+            recon, kl, free = recon + config.recon_weight * r, kl + k, free + e
+        steps += float(batch.mask.sum())
+        predicted += batch.predicted_steps(config.model)
+    rollout_error = free / predicted if rollout and predicted else 0.0
+    return {
+        "loss": (recon + kl) / steps + config.rollout_weight * rollout_error,
+        "recon": recon / steps,
+        "kl": kl / steps,
+        "rollout": rollout_error,
+    }
 
 
 def window_poses(ep: Episode, start: int, length: int, frame_skip: int) -> np.ndarray:
@@ -241,37 +248,116 @@ def validation_futures(
 # ----------------------------------------------------------------------------- the loop
 
 
+@dataclass
+class Batch:
+    """The tensors of one batch of windows (:class:`Windows` rows) and its noise: the
+    posterior draws of the ELBO (B, T, z) and, when the free-running error is weighted,
+    the prior draws of its rollouts (B, T - H, z)."""
+
+    x: torch.Tensor
+    mask: torch.Tensor
+    noise: torch.Tensor
+    rollout_noise: torch.Tensor | None = None
+    poses: torch.Tensor | None = None
+    goal: torch.Tensor | None = None
+    obstacles: torch.Tensor | None = None
+
+    @classmethod
+    def draw(
+        cls,
+        windows: Windows,
+        idx: np.ndarray,
+        config: VRNNConfig,
+        gen: torch.Generator,
+        rollout: bool,
+    ) -> Batch:
+        """Rows ``idx`` of ``windows`` with fresh noise from ``gen`` (the rollouts' draws,
+        and the windows' poses and scenes, only with ``rollout``)."""
+        x = torch.from_numpy(windows.x[idx])
+        noise = torch.randn((len(idx), x.shape[1], config.z_dim), generator=gen)
+        batch = cls(x, torch.from_numpy(windows.mask[idx]), noise)
+        if rollout:
+            steps = config.length - config.history
+            batch.rollout_noise = torch.randn((len(idx), steps, config.z_dim), generator=gen)
+            batch.poses = torch.from_numpy(windows.poses[idx])
+            batch.goal = torch.from_numpy(windows.goal[idx])
+            batch.obstacles = torch.from_numpy(windows.obstacles[idx])
+        return batch
+
+    def shards(self, n: int) -> list[Batch]:
+        """The batch cut into up to ``n`` row-slices, in order."""
+
+        def piece(t: torch.Tensor | None, i: int) -> torch.Tensor | None:
+            return None if t is None else t.chunk(n)[i]
+
+        return [
+            Batch(
+                x,
+                self.mask.chunk(n)[i],
+                self.noise.chunk(n)[i],
+                piece(self.rollout_noise, i),
+                piece(self.poses, i),
+                piece(self.goal, i),
+                piece(self.obstacles, i),
+            )
+            for i, x in enumerate(self.x.chunk(n))
+        ]
+
+    def rollout_error(self, net: VRNN) -> torch.Tensor | None:
+        """``net``'s free-running error per window (B,) on this batch
+        (:meth:`~cocarry.models.vrnn.VRNN.rollout_terms`); None when it was not drawn."""
+        if self.rollout_noise is None or self.poses is None:
+            return None
+        if self.goal is None or self.obstacles is None:
+            return None
+        return net.rollout_terms(
+            self.x, self.poses, self.goal, self.obstacles, self.mask, self.rollout_noise
+        )
+
+    def predicted_steps(self, config: VRNNConfig) -> float:
+        """Steps that the free-running error covers: T - H per window without padding."""
+        return float((self.mask.min(dim=1).values > 0).sum()) * (config.length - config.history)
+
+
 def batch_gradient(
     net: VRNN,
     params: list[torch.nn.Parameter],
-    x: torch.Tensor,
-    mask: torch.Tensor,
-    noise: torch.Tensor,
-    recon_weight: float,
+    batch: Batch,
+    config: TrainConfig,
     beta: float,
     pool: ThreadPoolExecutor,
-    shards: int,
-) -> tuple[float, float, list[torch.Tensor]]:
-    """The batch's summed reconstruction error and KL, and the gradient of its loss
-    (``recon_weight`` * recon + ``beta`` * KL per real step) with respect to ``params``.
+) -> tuple[float, float, float, list[torch.Tensor]]:
+    """The batch's summed reconstruction error, KL and free-running error (0 unless
+    weighted), and the gradient of its loss with respect to ``params``: ``recon_weight`` *
+    recon + ``beta`` * KL per real step, plus ``rollout_weight`` times the free-running
+    error per predicted step.
 
     The batch is cut into ``shards`` parts differentiated in parallel threads, one per core
     (:func:`torch.autograd.grad` per part, so that no gradient accumulates in a racing order;
     the parts' gradients are summed in order). The recurrence's kernels release the GIL, so
     each thread keeps a core busy; torch's own intra-op threads gain far less on these small
     products (``benchmarks/bench_training.py``)."""
-    n_real = mask.sum()
+    n_real = batch.mask.sum()
+    n_pred = max(1.0, batch.predicted_steps(config.model))
 
-    def part(
-        x: torch.Tensor, mask: torch.Tensor, noise: torch.Tensor
-    ) -> tuple[float, float, tuple]:
-        recon, kl = net.elbo_terms(x, mask, noise)
-        loss = (recon_weight * recon.sum() + beta * kl.sum()) / n_real
-        return _exact_sum(recon), _exact_sum(kl), torch.autograd.grad(loss, params)
+    def part(b: Batch) -> tuple[float, float, float, tuple]:
+        recon, kl = net.elbo_terms(b.x, b.mask, b.noise)
+        loss = (config.recon_weight * recon.sum() + beta * kl.sum()) / n_real
+        rollout = 0.0
+        err = b.rollout_error(net)
+        if err is not None:
+            loss = loss + config.rollout_weight * err.sum() / n_pred
+            rollout = _exact_sum(err)
+        return _exact_sum(recon), _exact_sum(kl), rollout, torch.autograd.grad(loss, params)
 
-    parts = _on_shards(pool, part, shards, x, mask, noise)
-    grads = [sum(gs[1:], gs[0]) for gs in zip(*(g for _, _, g in parts), strict=True)]
-    return sum(p[0] for p in parts), sum(p[1] for p in parts), grads
+    parts = list(pool.map(part, batch.shards(config.shards)))
+    grads = [sum(gs[1:], gs[0]) for gs in zip(*(p[3] for p in parts), strict=True)]
+    return (
+        sum(p[0] for p in parts),
+        sum(p[1] for p in parts),
+        sum(p[2] for p in parts),
+        grads,
+    )
 
 
 def _train_epoch(
@@ -290,45 +376,45 @@ def _train_epoch(
     after_step: Callable[[], Any] | None = None,
 ) -> tuple[list[float], int, float]:
     """One pass over the windows in the order drawn from ``rng``; returns the epoch's mean
-    [loss, recon, kl] per real step, the new global step and the last beta."""
+    [loss, recon, kl] per real step (the loss with the free-running error per predicted step
+    added) and that error, the new global step and the last beta."""
     net.train()
     params = [p for p in net.parameters() if p.requires_grad]
     batches: Any = _batches(len(windows), config.batch_size, rng.permutation(len(windows)))
     if bar is not None:
         batches = bar(batches, desc=f"epoch {epoch + 1}", leave=False, unit="batch")
     sums = np.zeros(3)
-    seen = 0.0
+    seen = free = predicted = 0.0
     beta = 0.0
+    w = config.rollout_weight
     for idx in batches:
         beta = beta_at(step, total_steps, config.beta_cycles, config.beta_ramp)
-        x, mask = torch.from_numpy(windows.x[idx]), torch.from_numpy(windows.mask[idx])
-        noise = torch.randn((len(idx), x.shape[1], config.model.z_dim), generator=gen)
-        r, k, grads = batch_gradient(
-            net, params, x, mask, noise, config.recon_weight, beta, pool, config.shards
-        )
+        batch = Batch.draw(windows, idx, config.model, gen, w > 0)
+        r, k, e, grads = batch_gradient(net, params, batch, config, beta, pool)
         for p, g in zip(params, grads, strict=True):
             p.grad = g
         torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
         opt.step()
         if after_step is not None:
             after_step()
-        n = float(mask.sum())
+        n, n_pred = float(batch.mask.sum()), batch.predicted_steps(config.model)
         r *= config.recon_weight
         sums += (r + beta * k, r, k)
         seen += n
+        free, predicted = free + e, predicted + n_pred
+        loss = (r + beta * k) / n + (w * e / n_pred if w > 0 and n_pred else 0.0)
         if step % config.log_every == 0:
-            for name, value in (
-                ("loss", (r + beta * k) / n),
-                ("recon", r / n),
-                ("kl", k / n),
-                ("beta", beta),
-                ("lr", opt.param_groups[0]["lr"]),
-            ):
+            scalars = [("loss", loss), ("recon", r / n), ("kl", k / n)]
+            if w > 0 and n_pred:
+                scalars.append(("rollout", e / n_pred))
+            for name, value in scalars + [("beta", beta), ("lr", opt.param_groups[0]["lr"])]:
                 writer.add_scalar(f"train/{name}", value, step)
         if bar is not None:
-            batches.set_postfix(loss=f"{(r + beta * k) / n:.3f}", beta=f"{beta:.2f}")
+            batches.set_postfix(loss=f"{loss:.3f}", beta=f"{beta:.2f}")
         step += 1
-    return (sums / seen).tolist(), step, beta
+    rollout = free / predicted if w > 0 and predicted else 0.0
+    loss, recon, kl = (sums / seen).tolist()
+    return [loss + w * rollout, recon, kl, rollout], step, beta
 
 
 def _state_path(run_dir: Path) -> Path:
@@ -383,7 +469,18 @@ def train(
     data = prepare_data(data_dir, config)
     torch.manual_seed(config.seed)
     net = VRNN(config.model)
-    net.set_normalization(**fit_normalization(data.train, config.model.residual))
+    init: dict[str, Any] = {}  # where the weights came from, for the checkpoints' meta
+    if saved is not None:  # the weights come from the run itself (below)
+        init = {k: v for k, v in saved["model"].get("meta", {}).items() if k == "init"}
+    elif config.init:  # its weights and standardisation: fine-tuning, as from the start
+        try:
+            start, start_meta = load_net(config.init, config.model.to_dict())
+        except CheckpointError as exc:
+            raise CheckpointError(f"config 'init': {exc}") from None
+        net.load_state_dict(start.state_dict())
+        init = {"init": {"checkpoint": config.init, "meta": start_meta}}
+    else:
+        net.set_normalization(**fit_normalization(data.train, config.model.residual))
     opt = torch.optim.Adam(net.parameters(), lr=config.lr)
     n_batches = math.ceil(len(data.train) / config.batch_size)
     total_steps = config.epochs * n_batches
@@ -454,15 +551,7 @@ def train(
                 sched.step if cosine else None,
             )
             net.eval()
-            val = validation_loss(
-                net,
-                data.val,
-                config.batch_size,
-                config.seed + 1,
-                config.recon_weight,
-                pool,
-                config.shards,
-            )
+            val = validation_loss(net, data.val, config, config.seed + 1, pool)
             model = MotionModel(net)
             futures = sampled_futures_error(model, data, config)
             if not cosine:
@@ -482,6 +571,11 @@ def train(
                 "val_loss": val["loss"],
                 "val_recon": val["recon"],
                 "val_kl": val["kl"],
+                **(
+                    {"train_rollout": sums[3], "val_rollout": val["rollout"]}
+                    if config.rollout_weight > 0
+                    else {}
+                ),
                 **{f"val_{k}": v for k, v in futures.items()},
                 "beta": beta,
                 "lr": opt.param_groups[0]["lr"],
@@ -501,6 +595,7 @@ def train(
                 "val_loss": val["loss"],
                 "data": data.info,
                 "train_config": config.to_dict(),
+                **init,
             }
             if improved:
                 save_model(run_dir / BEST, net, meta)

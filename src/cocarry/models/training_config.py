@@ -52,6 +52,16 @@ class TrainConfig:
         "weight of the squared error against the KL: 1 / (2 sigma^2) of the "
         "Gaussian decoder the ELBO assumes (standardised units)",
     )
+    rollout_weight: float = opt(
+        0.0,
+        "weight of the free-running error (the paper's recurrence: predictions fed back "
+        "after H steps) beside the ELBO; 0: the ELBO alone",
+    )
+    init: str = opt(
+        "",
+        "start from this checkpoint's weights and standardisation (a file, run directory "
+        "or 'default'), of the same model config; '': fresh weights",
+    )
     epochs: int = opt(200, "maximum epochs")
     batch_size: int = opt(64, "windows per batch")
     shards: int = opt(
@@ -99,12 +109,15 @@ class TrainConfig:
                 f"config 'lr_schedule' must be 'plateau' or 'cosine', got {self.lr_schedule!r}"
             )
         check_ints(self, ("figure_every", "seed"), 0)
+        if not isinstance(self.init, str):
+            raise ValueError(f"config 'init' must be a checkpoint path or name, got {self.init!r}")
         check_ranges(
             self,
             (
                 ("lr", 0, math.inf, False, False),
                 ("grad_clip", 0, math.inf, False, False),
                 ("recon_weight", 0, math.inf, False, False),
+                ("rollout_weight", 0, math.inf, True, False),
                 ("plateau_factor", 0, 1, False, False),
                 ("beta_ramp", 0, 1, False, True),
                 ("lr_floor", 0, 1, False, True),

@@ -42,6 +42,10 @@ from torch import nn
 from cocarry.models import bptt, layers
 from cocarry.models import features as feat
 
+# the position error's unit in the free-running loss (px): a 10 px error weighs as much as a
+# predicted change one standard deviation off
+ROLLOUT_POSITION_PX = 10.0
+
 
 @dataclass(frozen=True)
 class VRNNConfig:
@@ -203,11 +207,46 @@ class VRNN(nn.Module):
             recon_mask[:, 0] = 0.0
         return recon * recon_mask, kl * mask
 
+    def rollout_terms(
+        self,
+        x: torch.Tensor,
+        poses: torch.Tensor,
+        goal: torch.Tensor,
+        obstacles: torch.Tensor,
+        mask: torch.Tensor,
+        noise: torch.Tensor,
+    ) -> torch.Tensor:
+        """Per-window free-running error (B,), zero for windows with padding (``mask`` (B, T)
+        not all 1): encode the first H steps of the raw features ``x`` (B, T, 8) as
+        prediction does, roll the T - H later steps out from the prior with ``noise``
+        (B, T - H, z), and sum over those steps the squared error of each predicted change
+        [dx, dy, d cos, d sin] (in units of the inputs' standard deviations) plus that of the
+        predicted position (in units of ``ROLLOUT_POSITION_PX``) against ``poses``
+        (B, T + 1, 3), the window's poses at model steps. ``goal`` (B, 2) and ``obstacles``
+        (B, K, 2, inf where a scene has fewer) are the windows' scenes. This is the
+        paper's recurrence, in which predictions replace the inputs after H steps; the ELBO
+        of :meth:`elbo_terms` teaches one step at a time and lets small biases of the
+        predicted change add up over a rollout (``docs/experiments.md``)."""
+        hist = self.config.history
+        h = self.encode_means(x[:, :hist])
+        last = poses[:, hist]
+        state = torch.cat(
+            [last[:, :2], last[:, 2:3].cos(), last[:, 2:3].sin(), x[:, hist - 1, :4]], -1
+        )
+        pred = self.free_run(h, state, goal, obstacles, noise)
+        truth = torch.cat([poses[..., :2], poses[..., 2:3].cos(), poses[..., 2:3].sin()], -1)
+        truth = truth[:, hist:]
+        change = torch.diff(torch.cat([truth[:, :1], pred], 1), dim=1)
+        err = ((change - torch.diff(truth, dim=1)) / self.x_std[:4]) ** 2
+        pos = ((pred[..., :2] - truth[:, 1:, :2]) / ROLLOUT_POSITION_PX) ** 2
+        full = (mask.min(dim=1).values > 0).to(err.dtype)
+        return (err.sum((1, 2)) + pos.sum((1, 2))) * full
+
     # -- prediction (reference implementation; see fast.py for the planner's path) ----------
 
-    @torch.no_grad()
-    def encode(self, x: torch.Tensor) -> list[torch.Tensor]:
-        """GRU state after the observed steps x (B, L, 8 raw), using posterior means."""
+    def encode_means(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """GRU state after the observed steps x (B, L, 8 raw), using posterior means
+        (differentiable; :meth:`encode` without gradients)."""
         px = self.phi_x((x - self.x_mean) / self.x_std)
         h = self.zero_state(x.shape[0])
         for t in range(x.shape[1]):
@@ -216,7 +255,11 @@ class VRNN(nn.Module):
         return h
 
     @torch.no_grad()
-    def rollout(
+    def encode(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """GRU state after the observed steps x (B, L, 8 raw), using posterior means."""
+        return self.encode_means(x)
+
+    def free_run(
         self,
         h: list[torch.Tensor],
         state: torch.Tensor,
@@ -224,11 +267,12 @@ class VRNN(nn.Module):
         obstacles: torch.Tensor,
         noise: torch.Tensor,
     ) -> torch.Tensor:
-        """Sample futures from the prior: ``h`` the encoded state (per layer, (B, r)),
+        """Differentiable rollout from the prior: ``h`` the encoded state (per layer, (B, r)),
         ``state`` (B, 8) the last pose as [x, y, cos, sin] and the last observed change,
-        ``goal`` (2,), ``obstacles`` (K, 2), ``noise`` (B, N, z) standard normal. Returns
-        poses (B, N, 3)."""
-        xy, cs, change = state[:, 0:2].clone(), state[:, 2:4].clone(), state[:, 4:8].clone()
+        ``goal`` (2,) or (B, 2), ``obstacles`` (K, 2) or (B, K, 2), ``noise`` (B, N, z)
+        standard normal. Returns the integrated [x, y, cos, sin] (B, N, 4); the (cos, sin)
+        pair is not normalised."""
+        xy, cs, change = state[:, 0:2], state[:, 2:4], state[:, 4:8]
         out = []
         for t in range(noise.shape[1]):
             mu, lv = self.prior_dist(h[-1])
@@ -237,23 +281,31 @@ class VRNN(nn.Module):
             change = change + step if self.config.residual else step
             xy = xy + change[:, 0:2]
             cs = cs + change[:, 2:4]
-            out.append(
-                torch.cat([xy, torch.atan2(cs[:, 1:2], cs[:, 0:1]).remainder(feat.TWO_PI)], -1)
-            )
+            out.append(torch.cat([xy, cs], -1))
             x_t = torch.cat([change, self.ego_vectors(xy, cs, goal, obstacles)], -1)
             h = self.recur(h, self.phi_x((x_t - self.x_mean) / self.x_std), pz)
         return torch.stack(out, 1)
 
     @staticmethod
+    def poses(states: torch.Tensor) -> torch.Tensor:
+        """Poses [x, y, theta] (..., 3), theta in [0, 2 pi), of :meth:`free_run`'s states."""
+        theta = torch.atan2(states[..., 3:4], states[..., 2:3]).remainder(feat.TWO_PI)
+        return torch.cat([states[..., :2], theta], -1)
+
+    @staticmethod
     def ego_vectors(
         xy: torch.Tensor, cs: torch.Tensor, goal: torch.Tensor, obstacles: torch.Tensor
     ) -> torch.Tensor:
-        """Torch twin of :func:`features.ego_vectors` for poses given as (x, y) and an
-        unnormalised (cos, sin)."""
+        """Torch twin of :func:`features.ego_vectors` for poses given as (x, y) (B, 2) and an
+        unnormalised (cos, sin); ``goal`` (2,) or (B, 2), ``obstacles`` (K, 2) or (B, K, 2)
+        with inf rows for absent obstacles (no obstacle at all: the vector is 0)."""
         cs = cs / cs.norm(dim=-1, keepdim=True)
         c, s = cs[:, 0], cs[:, 1]
-        if len(obstacles):
-            nearest = obstacles[((xy[:, None, :] - obstacles) ** 2).sum(-1).argmin(-1)]
+        if obstacles.shape[-2]:
+            obs = obstacles.expand(len(xy), *obstacles.shape[-2:])
+            d2 = ((xy[:, None, :] - obs) ** 2).sum(-1)
+            nearest = obs[torch.arange(len(xy)), d2.argmin(-1)]
+            nearest = torch.where(torch.isfinite(nearest), nearest, xy)
         else:
             nearest = xy
         vecs = []

@@ -31,6 +31,9 @@ class Windows:
     start: np.ndarray  # (M,) first frame
     dropped: int  # episodes too short to use
     padded: int  # windows shorter than T
+    poses: np.ndarray  # (M, T + 1, 3) float32 poses at model steps, the last repeated on padding
+    goal: np.ndarray  # (M, 2) float32 goal centre of the window's scene
+    obstacles: np.ndarray  # (M, K, 2) float32 obstacle centres, inf where a scene has fewer
 
     def __len__(self) -> int:
         return len(self.x)
@@ -60,7 +63,7 @@ def cut_windows(
         raise ValueError(
             f"stride, length and frame_skip must be >= 1, got {stride}, {length}, {frame_skip}"
         )
-    xs, masks, eps, starts = [], [], [], []
+    xs, masks, eps, starts, window_poses = [], [], [], [], []
     dropped = padded = 0
     span = length * frame_skip
     for i, ep in enumerate(episodes):
@@ -69,10 +72,13 @@ def cut_windows(
         if full:
             f = feat.step_features(poses, ep.scenario) if frame_skip == 1 else None
             for s in full:
-                if f is not None:
-                    xs.append(f[s : s + length])
-                else:
-                    xs.append(feat.step_features(poses[s : s + span + 1 : frame_skip], ep.scenario))
+                at_steps = poses[s : s + span + 1 : frame_skip]
+                xs.append(
+                    f[s : s + length]
+                    if f is not None
+                    else feat.step_features(at_steps, ep.scenario)
+                )
+                window_poses.append(at_steps)
                 masks.append(np.ones(length))
                 eps.append(i)
                 starts.append(s)
@@ -81,31 +87,45 @@ def cut_windows(
         if steps < min_steps:
             dropped += 1
             continue
+        at_steps = poses[: steps * frame_skip + 1 : frame_skip]
         x = np.zeros((length, feat.N_FEATURES))
-        x[:steps] = feat.step_features(poses[: steps * frame_skip + 1 : frame_skip], ep.scenario)
+        x[:steps] = feat.step_features(at_steps, ep.scenario)
         m = np.zeros(length)
         m[:steps] = 1.0
         xs.append(x)
+        window_poses.append(np.concatenate([at_steps, np.repeat(at_steps[-1:], length - steps, 0)]))
         masks.append(m)
         eps.append(i)
         starts.append(0)
         padded += 1
+    k = max((len(e.scenario.obstacles) for e in episodes), default=0)
+    obstacles = np.full((len(episodes), k, 2), np.inf)
+    for i, ep in enumerate(episodes):
+        obstacles[i, : len(ep.scenario.obstacles)] = ep.scenario.obstacles
+    goals = np.array([e.scenario.goal for e in episodes], dtype=np.float64).reshape(-1, 2)
+    index = np.asarray(eps, dtype=np.int64)
     if not xs:
         return Windows(
             np.zeros((0, length, feat.N_FEATURES), np.float32),
             np.zeros((0, length), np.float32),
-            np.zeros(0, np.int64),
+            index,
             np.zeros(0, np.int64),
             dropped,
             padded,
+            np.zeros((0, length + 1, 3), np.float32),
+            np.zeros((0, 2), np.float32),
+            np.zeros((0, k, 2), np.float32),
         )
     return Windows(
         x=np.stack(xs).astype(np.float32),
         mask=np.stack(masks).astype(np.float32),
-        episode=np.asarray(eps, dtype=np.int64),
+        episode=index,
         start=np.asarray(starts, dtype=np.int64),
         dropped=dropped,
         padded=padded,
+        poses=np.stack(window_poses).astype(np.float32),
+        goal=goals[index].astype(np.float32),
+        obstacles=obstacles[index].astype(np.float32),
     )
 
 

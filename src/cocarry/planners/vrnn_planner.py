@@ -57,11 +57,11 @@ defaults"):
   unless another candidate scores clearly better.
 - ``rotation_penalty`` 0 (off): charging turns made plans turn like people's but collided more
   in tight scenarios.
-- ``effort`` 0.7, ``effort_tau_s`` 0.3 s and ``doubt_px`` 25 (``pace="person"``): with the
-  developers' simulated people these bring the team closest to the demonstrations' pace and
-  variation (``doubt_px`` lies in the upper part of the candidates' usual spread, so only the
-  wider spreads hold the robot back; ``docs/experiments.md``, 2026-12-24); the timing defaults
-  are the demonstrations' own (:mod:`~cocarry.planners.human_timing`).
+- ``effort`` 0.8, ``effort_tau_s`` 0.3 s and ``doubt_px`` 15 (``pace="person"``): with the
+  developers' simulated people and the shipped model these bring the team closest to the
+  demonstrations' pace and variation (``docs/experiments.md``, 2026-12-24: set again when the
+  model was fine-tuned on its free-running error); the timing defaults are the
+  demonstrations' own (:mod:`~cocarry.planners.human_timing`).
 
 Real time (``realtime=True``, the ``vrnn`` partner). Planning runs apart from control: ``act``
 records the pose, hands the history to a worker thread
@@ -162,12 +162,12 @@ class PlannerConfig:
     pace_tau_s: float = 0.5  # pace "model": time constant of closing the gap to the plan's speed
     pace_ahead_s: float = 1.5  # pace "model": how far ahead on the plan its velocity is read
     pace_smooth_s: float = 0.0  # pace "model": first-order filter on the target velocity; 0 off
-    effort: float = 0.7  # pace "person": strength at the model's pace [share of full strength]
+    effort: float = 0.8  # pace "person": strength at the model's pace [share of full strength]
     effort_tau_s: float = 0.3  # pace "person": time constant of the strength's filter [s]
     start_latency_s: float = START_LATENCY_S  # pace "person": mean reaction time [s]
     hesitation_rate: float = SPELL_RATE  # pace "person": idle spells per second [1/s]
     hesitation_s: float = SPELL_S  # pace "person": mean idle-spell length [s]
-    doubt_px: float = 25.0  # pace "person": candidates' spread above which it holds back [px]
+    doubt_px: float = 15.0  # pace "person": candidates' spread above which it holds back [px]
     kp: Any = TRACKING_KP
     heading_limit: float = 0.35  # rad: the waypoint's heading error is clipped to this (docstring)
     model: str | None = (

@@ -36,8 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--train",
         action="store_true",
-        help="train a new model on the dataset first "
-        "(the 'fast' preset: about 9 minutes on 2 cores)",
+        help="train a new model on the dataset first (the 'fast' preset, then the 'rollout' "
+        "fine-tuning: about 11 minutes on 2 cores)",
     )
     p.add_argument(
         "--quick", action="store_true", help="tiny sizes (a smoke test; minutes become seconds)"
