@@ -21,7 +21,9 @@ Training is teacher-forced over whole windows (the per-step ELBO: weighted squar
 the standardised target plus beta times KL(q || p), see :mod:`.training`; in residual form
 the first step of a window, whose previous change is not in the window, only provides
 context); its sequential part, posterior to GRU, runs in the kernels of :mod:`.bptt`,
-the rest on the whole window at once. Prediction encodes the observed history with the
+the rest on the whole window at once. Optionally (:meth:`VRNN.rollout_terms`) each window is
+also rolled out from its first H steps as prediction does, and the error of that free run
+trained on too. Prediction encodes the observed history with the
 posterior (its mean, so the context is deterministic) and then rolls out from the prior,
 decoding a change, integrating the pose and recomputing that pose's ego features each step.
 
