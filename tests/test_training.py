@@ -395,3 +395,12 @@ def test_train_and_eval_plans_command_lines(dataset, tmp_path, capsys):
         == 2
     )
     assert "no episodes" in capsys.readouterr().err
+
+
+def test_print_config_shows_the_run_a_preset_and_overrides_make(capsys):
+    assert main(["train", "--config", "rollout", "--epochs", "4", "--print-config"]) == 0
+    shown = yaml.safe_load(capsys.readouterr().out)
+    want = load_config("rollout").with_overrides(epochs=4)
+    assert TrainConfig.from_dict(shown) == want and shown["init"] == "default"
+    assert main(["train", "--print-config"]) == 0
+    assert TrainConfig.from_dict(yaml.safe_load(capsys.readouterr().out)) == TrainConfig()

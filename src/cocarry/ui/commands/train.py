@@ -8,6 +8,7 @@ Examples::
     cocarry train --data DIR --out runs/vrnn --config my.yaml --epochs 50 --seed 1
     cocarry train --data DIR --out runs/vrnn --resume        # continue a killed run exactly
     cocarry train --print-config > my.yaml                   # the documented defaults
+    cocarry train --config rollout --epochs 4 --print-config # what that run would use
     cocarry train --model diffusion --data DIR --out runs/diffusion --config fast
     cocarry train --model bc --print-config                  # that model's defaults
 
@@ -65,7 +66,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the final summary as JSON")
     p.add_argument(
-        "--print-config", action="store_true", help="print the default configuration and exit"
+        "--print-config",
+        action="store_true",
+        help="print the configuration a run would use (the defaults, or --config's, with "
+        "--epochs and --seed applied) and exit",
     )
     p.set_defaults(func=run, command="train")
 
@@ -73,10 +77,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.model != "vrnn":
         return _run_policy(args)
-    from cocarry.models.training_config import config_yaml, load_config
+    from cocarry.models.training_config import TrainConfig, config_yaml, load_config
 
+    config = load_config(args.config) if args.config else None
+    overrides = {"epochs": args.epochs, "seed": args.seed}
     if args.print_config:
-        sys.stdout.write(config_yaml())
+        sys.stdout.write(config_yaml((config or TrainConfig()).with_overrides(**overrides)))
         return 0
     if args.data is None or args.out is None:
         raise ValueError("--data and --out are required")
@@ -86,8 +92,6 @@ def run(args: argparse.Namespace) -> int:
     from cocarry.models.training import train
 
     torch.set_num_threads(args.threads or 1)
-    config = load_config(args.config) if args.config else None
-    overrides = {"epochs": args.epochs, "seed": args.seed}
     summary = train(
         args.data,
         args.out,
@@ -105,8 +109,12 @@ def run(args: argparse.Namespace) -> int:
 def _run_policy(args: argparse.Namespace) -> int:
     from cocarry.models.policy_config import config_yaml, default_config, load_policy_config
 
+    config = load_policy_config(args.config, args.model) if args.config else None
     if args.print_config:
-        sys.stdout.write(config_yaml(default_config(args.model)))
+        shown = (config or default_config(args.model)).with_overrides(
+            epochs=args.epochs, seed=args.seed
+        )
+        sys.stdout.write(config_yaml(shown))
         return 0
     if args.data is None or args.out is None:
         raise ValueError("--data and --out are required")
@@ -115,7 +123,6 @@ def _run_policy(args: argparse.Namespace) -> int:
     from cocarry.models.policy_training import train_policy
 
     torch.set_num_threads(args.threads or 2)
-    config = load_policy_config(args.config, args.model) if args.config else None
     if config is None and not args.resume:
         config = default_config(args.model)
     summary = train_policy(
