@@ -20,6 +20,7 @@ randomness comes from the generator given: same seed, same spells.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -27,6 +28,20 @@ START_LATENCY_S = 0.5  # mean time before the first push [s]
 SPELL_RATE = 0.08  # idle spells per second after the first push [1/s]
 SPELL_S = 0.36  # mean length of an idle spell [s]
 _LATENCY_SPREAD = (0.6, 1.4)  # run-to-run factor on the reaction time
+
+
+def check_timing(values: Mapping[str, float]) -> None:
+    """ValueError naming each of the timing settings ``values`` (name -> seconds or rate per
+    second) that is not a finite number >= 0."""
+    bad = {
+        k: v
+        for k, v in values.items()
+        if isinstance(v, bool)
+        or not isinstance(v, (int, float))
+        or not (math.isfinite(v) and v >= 0)
+    }
+    if bad:
+        raise ValueError(f"{', '.join(bad)} must be finite and >= 0, got {bad}")
 
 
 class Hesitation:
@@ -41,10 +56,9 @@ class Hesitation:
         spell_s: float = SPELL_S,
         dt: float = 1.0 / 30.0,
     ) -> None:
-        values = {"start_latency_s": start_latency_s, "rate": rate, "spell_s": spell_s}
-        bad = {k: v for k, v in values.items() if not (math.isfinite(v) and v >= 0)}
-        if bad or not dt > 0:
-            raise ValueError(f"hesitation settings must be finite and >= 0 (dt > 0), got {bad}")
+        check_timing({"start_latency_s": start_latency_s, "rate": rate, "spell_s": spell_s})
+        if not dt > 0:
+            raise ValueError(f"hesitation dt must be > 0, got {dt!r}")
         self.rng = rng
         self.start_latency_s, self.rate, self.spell_s, self.dt = start_latency_s, rate, spell_s, dt
         self._idle_frames = 0

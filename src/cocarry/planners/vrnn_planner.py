@@ -108,7 +108,13 @@ from cocarry.planners.control import (
     TeamController,
     pose_error,
 )
-from cocarry.planners.human_timing import SPELL_RATE, SPELL_S, START_LATENCY_S, Hesitation
+from cocarry.planners.human_timing import (
+    SPELL_RATE,
+    SPELL_S,
+    START_LATENCY_S,
+    Hesitation,
+    check_timing,
+)
 from cocarry.planners.scoring import plan_deviation, score_candidates
 from cocarry.sim import geometry
 from cocarry.sim.scenario import Scenario
@@ -231,12 +237,9 @@ class PlannerConfig:
                 f"effort must be in (0, 1] and effort_tau_s, doubt_px > 0, "
                 f"got {self.effort!r}, {self.effort_tau_s!r}, {self.doubt_px!r}"
             )
-        timing = ("start_latency_s", "hesitation_rate", "hesitation_s")
-        if any(getattr(self, k) < 0 for k in timing):
-            raise ValueError(
-                f"{', '.join(timing)} must be >= 0, got "
-                f"{', '.join(repr(getattr(self, k)) for k in timing)}"
-            )
+        check_timing(
+            {k: getattr(self, k) for k in ("start_latency_s", "hesitation_rate", "hesitation_s")}
+        )
 
 
 @dataclass(frozen=True)
