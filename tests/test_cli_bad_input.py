@@ -202,6 +202,12 @@ OUTPUTS = [
         "--json",
         "file",
     ),
+    (
+        "eval likeness --json",
+        ["eval", "likeness", "{ds}/test_holdout", "--reference", "{ds}/train", "--json", "{out}"],
+        "--json",
+        "file",
+    ),
     ("reproduce", ["reproduce", "--quick", "--out", "{out}"], "--out", "dir"),
 ]
 IDS = [o[0] for o in OUTPUTS]
@@ -457,6 +463,8 @@ def test_os_system_is_never_called(ctx, capsys, tmp_path, monkeypatch):
             ["train", "--data", "{ds}", "--out", "{ok}/t", "--config", "{dir}"],
             "{dir}: is a directory",
         ),
+        (["eval", "likeness", "{ep}", "--reference", "{ds}/train"], "{ep}: not a directory"),
+        (["eval", "likeness", "{ds}/train", "--reference", "{file}"], "{file}: not a directory"),
     ],
     ids=[
         "maps dir",
@@ -466,6 +474,8 @@ def test_os_system_is_never_called(ctx, capsys, tmp_path, monkeypatch):
         "showcase dir",
         "hil maps binary",
         "train config dir",
+        "likeness runs file",
+        "likeness reference file",
     ],
 )
 def test_wrong_kind_of_input_file(ctx, capsys, argv, path):

@@ -482,33 +482,79 @@ def task_figure(metrics: dict, path: Path) -> None:
     save_figure(fig, str(path))
 
 
+def likeness_axes(ax: plt.Axes, points: dict[str, tuple[float, float]], title: str) -> None:
+    """One panel of success (%) against the perceivable judge's AUC: a labelled point per
+    planner or group (``points``: name -> (AUC, success %)), 0.5 (indistinguishable) dotted."""
+    for i, (name, (auc, success)) in enumerate(points.items()):
+        ax.scatter(auc, success, color=COLORS.get(name, f"C{i % 10}"), s=40, zorder=3)
+        ax.annotate(name, (auc, success), fontsize=7, xytext=(4, 3), textcoords="offset points")
+    ax.axvline(0.5, color="gray", ls=":", lw=1)
+    ax.set_xlim(0.4, 1.02)
+    ax.set_ylim(0, 105)
+    ax.set_xlabel("perceivable-feature AUC against human pairs (0.5 = indistinguishable)")
+    ax.set_title(title, fontsize=9)
+
+
 def likeness_figure(metrics: dict, path: Path) -> None:
     """Success (both splits' cells pooled) against the perceivable judge's AUC, one point per
     planner and setting, one panel per family of simulated people: the trade-off between
     reaching the goal and moving like a person."""
     fig, axes = plt.subplots(1, len(LIKENESS_KEYS), figsize=(11, 4), sharey=True)
     for ax, (human, key) in zip(axes, LIKENESS_KEYS.items(), strict=True):
+        points = {}
         for planner, s in metrics.get(key, {}).items():
             cells = [
                 c for k, c in metrics["table3_task"].items() if k.split("/")[1:] == [planner, human]
             ]
             episodes = sum(c["episodes"] for c in cells)
-            if not episodes:
-                continue
-            success = 100 * sum(c["success_rate"] * c["episodes"] for c in cells) / episodes
-            auc = s["variants"]["perceivable"]["auc"]
-            ax.scatter(auc, success, color=COLORS.get(planner, "gray"), s=40, zorder=3)
-            ax.annotate(
-                planner, (auc, success), fontsize=7, xytext=(4, 3), textcoords="offset points"
-            )
-        ax.axvline(0.5, color="gray", ls=":", lw=1)
-        ax.set_xlim(0.4, 1.02)
-        ax.set_ylim(0, 105)
-        ax.set_xlabel("perceivable-feature AUC against human pairs (0.5 = indistinguishable)")
-        ax.set_title(f"with {human} people", fontsize=9)
+            if episodes:
+                success = 100 * sum(c["success_rate"] * c["episodes"] for c in cells) / episodes
+                points[planner] = (s["variants"]["perceivable"]["auc"], success)
+        likeness_axes(ax, points, f"with {human} people")
     axes[0].set_ylabel("success % (holdout and unseen)")
     fig.tight_layout()
     save_figure(fig, str(path))
+
+
+def likeness_runs_figure(result: dict, path: Path) -> None:
+    """``cocarry eval likeness``'s figure: each group's success against its perceivable AUC
+    (:func:`cocarry.eval.judge_runs.judge_runs`'s result)."""
+    points = {
+        name: (s["variants"]["perceivable"]["auc"], 100 * result["groups"][name]["success_rate"])
+        for name, s in result["human_likeness"].items()
+    }
+    fig, ax = plt.subplots(figsize=(6, 4))
+    likeness_axes(ax, points, f"against {result['reference']['source']}")
+    ax.set_ylabel("success %")
+    fig.tight_layout()
+    save_figure(fig, str(path))
+
+
+def likeness_markdown(result: dict) -> str:
+    """``cocarry eval likeness``'s report as Markdown: the groups, both judges' AUCs, the
+    features that give each group away and, if it was run, the motion judge."""
+    ref = result["reference"]
+    groups = _table(
+        ["group", "episodes", "success", "classifier AUC"],
+        [
+            [name, str(g["episodes"]), f"{100 * g['success_rate']:.1f} %"]
+            + [_classifier_auc(result, name)]
+            for name, g in result["groups"].items()
+        ],
+    )
+    parts = [
+        f"Reference: {ref['episodes']} human-human episodes, {ref['source']}. Classifier: "
+        f"seed {result['seed']}, {result['folds']} folds, {result['repeats']} permutation "
+        "repeats (out-of-fold AUC; 0.5 = indistinguishable).",
+        groups,
+        _turing(result),
+        "What gives each group away (permutation importance, top 3 per judge):",
+        _turing_features(result),
+    ]
+    if "motion_judge" in result:
+        parts += ["Motion under the paper's model of real people (lower = closer):"]
+        parts += [_motion_judge(result)]
+    return "\n\n".join(parts) + "\n"
 
 
 def planner_gifs(cells: list[dict], out: Path) -> dict[str, str]:

@@ -54,6 +54,7 @@ from cocarry.data.dataset import load_split
 from cocarry.data.episode import Episode, load_episode
 from cocarry.eval.episode_metrics import aggregate, trajectory_comparison
 from cocarry.eval.humanlike import human_likeness
+from cocarry.eval.judge_runs import JUDGE_SPLITS
 from cocarry.eval.scenarios import SPLIT_ALIASES, resolve_scenarios
 from cocarry.eval.sweep import Task, run_sweep, tasks_for
 from cocarry.io.atomic import atomic_write_text
@@ -358,9 +359,7 @@ def reproduce(
             if cell["human"] in runs:
                 runs[cell["human"]].setdefault(cell["planner"], []).extend(cell_runs)
     with timer.part("human-likeness"):
-        human_human = [
-            e for s in ("val", "test_holdout", "unseen_map") for e in load_split(data_dir, s)
-        ]
+        human_human = [e for s in JUDGE_SPLITS for e in load_split(data_dir, s)]
         likeness = {
             key: human_likeness(human_human, runs[family], seed=settings.seed)
             for family, key in LIKENESS_KEYS.items()

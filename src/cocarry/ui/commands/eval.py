@@ -1,6 +1,8 @@
 r"""``cocarry eval``: evaluations. ``cocarry eval plans`` compares sampled plans with held-out
 demonstrations (the paper's Table I): L2, Frechet distance (overall and per x, y, theta) and
-variance, plus a figure of sampled futures on a few maps.
+variance, plus a figure of sampled futures on a few maps. ``cocarry eval teams`` plays a robot
+with a human partner on many scenarios (Tables II, III); ``cocarry eval likeness`` judges how
+human-like saved runs are.
 
 Examples::
 
@@ -20,6 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from cocarry.ui.args import check_output_file, non_negative_int, output_file, positive_int
+from cocarry.ui.commands.eval_likeness import add_likeness
 from cocarry.ui.commands.eval_teams import add_teams
 
 if TYPE_CHECKING:  # imported where used: it loads matplotlib
@@ -91,7 +94,7 @@ def _register_plans(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run_plans, command="eval plans")
 
 
-EVAL_COMMANDS = (_register_plans, add_teams)
+EVAL_COMMANDS = (_register_plans, add_teams, add_likeness)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
