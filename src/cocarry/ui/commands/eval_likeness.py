@@ -20,6 +20,10 @@ them by their maps as well; for a matched reference, run pairs of people on the 
 configurations (``eval teams --robot sim-human`` with the same ``--maps`` and ``--seed``: the same
 scenarios and the same person at the human end) and pass their directory. Corrupt episode files
 stop the command with their name, unless ``--skip-bad`` lists and leaves them out.
+
+A group's folds and permutations are drawn from ``--seed`` and the group's name, so its numbers
+do not depend on the groups judged beside it; another name draws other folds (an AUC moves by
+about 0.03 with the folds alone).
 """
 
 from __future__ import annotations
