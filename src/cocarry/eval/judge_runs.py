@@ -76,15 +76,14 @@ def reference_splits(spec: str) -> tuple[str, ...]:
     """The dataset splits named by ``data:SPLIT[,SPLIT...]`` (``data:holdout`` etc. as in
     ``eval teams --maps``; ``data:`` alone: :data:`JUDGE_SPLITS`). ValueError naming the
     value when it is not that form or names an unknown split."""
-    if spec in ("data", "data:"):
+    if spec == "data:":
         return JUDGE_SPLITS
     if not spec.startswith("data:"):
         raise ValueError(f"{spec!r} is not of the form data:SPLIT[,SPLIT...]")
     splits = []
     for name in spec.removeprefix("data:").split(","):
         split = dataset_split(f"data:{name}")
-        if split is None:  # cannot happen: the prefix is there
-            raise ValueError(f"{spec!r}: no split named")
+        assert split is not None  # the prefix is there
         splits.append(split)
     return tuple(dict.fromkeys(splits))
 
@@ -98,7 +97,7 @@ def load_reference(
     """A description and the episodes of the human-human reference: ``spec`` a directory of
     episodes, or ``data:SPLIT[,SPLIT...]`` of the dataset ``data`` (None: the dataset's
     :data:`JUDGE_SPLITS`). Errors name ``--reference`` or ``--data``."""
-    if spec is None or spec.startswith("data:") or spec == "data":
+    if spec is None or spec.startswith("data:"):
         if data is None:
             raise ValueError(
                 "--reference: give --data DATASET (its demonstrations are the reference) or a "
