@@ -177,8 +177,9 @@ def _without_timings(tree):
 
 def test_reproduce_train_uses_the_fast_preset_then_fine_tunes_it(tmp_path, monkeypatch):
     """--train must fit a laptop: the 10-minute ``fast`` schedule, not the paper's 200 epochs,
-    then the ``rollout`` fine-tuning from that run, as the shipped model was made. (The run
-    stops right after the second training call; the pipeline itself is tested above.)"""
+    then the ``rollout`` fine-tuning from that run and the ``energy`` one from that, as the
+    shipped model was made. (The run stops right after the third training call; the pipeline
+    itself is tested above.)"""
     import cocarry.eval.reproduce as reproduce
     import cocarry.models.training as training
     from cocarry.models.training_config import load_config
@@ -190,7 +191,7 @@ def test_reproduce_train_uses_the_fast_preset_then_fine_tunes_it(tmp_path, monke
 
     def fake_train(data_dir, run_dir, config=None, *, overrides=None, **kw):
         calls.append((run_dir, config, overrides))
-        if len(calls) == 2:
+        if len(calls) == 3:
             raise Stop
 
     monkeypatch.setattr(reproduce, "build_dataset", lambda *a, **k: {})
@@ -205,5 +206,10 @@ def test_reproduce_train_uses_the_fast_preset_then_fine_tunes_it(tmp_path, monke
             tmp_path / "finetune",
             load_config("rollout"),
             {"seed": 3, "epochs": 1, "init": str(tmp_path / "train")},
+        ),
+        (
+            tmp_path / "spread",
+            load_config("energy"),
+            {"seed": 3, "epochs": 1, "init": str(tmp_path / "finetune")},
         ),
     ]

@@ -134,6 +134,7 @@ def test_packaged_preset_loads_by_name_and_a_missing_file_names_the_presets(tmp_
         ("lr_schedule: step\n", "'lr_schedule' must be 'plateau' or 'cosine'"),
         ("lr_floor: 0\n", "'lr_floor' must be a number in \\(0, 1\\]"),
         ("rollout_weight: -1\n", "'rollout_weight' must be a number in \\[0, inf\\)"),
+        ("rollout_score: cubed\n", "'rollout_score' must be one of \\('squared', 'energy'\\)"),
         ("init: 3\n", "'init' must be a checkpoint path or name"),
     ],
 )
@@ -163,7 +164,17 @@ def _free_running_loss(net: VRNN, w, gen: torch.Generator) -> torch.Tensor:
     return net.rollout_terms(*args, torch.randn((len(w), 15, 6), generator=gen)).mean()
 
 
-@pytest.mark.parametrize("loss_of", [_elbo_loss, _free_running_loss], ids=["elbo", "rollout"])
+def _energy_loss(net: VRNN, w, gen: torch.Generator) -> torch.Tensor:
+    args = [torch.from_numpy(a) for a in (w.x, w.poses, w.goal, w.obstacles, w.mask)]
+    draws = [torch.randn((len(w), 15, 6), generator=gen) for _ in range(2)]
+    return net.rollout_terms(*args, *draws).mean()
+
+
+@pytest.mark.parametrize(
+    "loss_of",
+    [_elbo_loss, _free_running_loss, _energy_loss],
+    ids=["elbo", "rollout", "rollout-energy"],
+)
 def test_loss_decreases_on_a_tiny_dataset(loss_of):
     w = cut_windows([carry_episode(i, 60) for i in range(4)], length=20, stride=10)
     torch.manual_seed(0)
@@ -204,6 +215,27 @@ def test_batch_gradient_on_shards_is_the_whole_batch_gradient(shards):
     )
     for p, g in zip(params, grads, strict=True):
         assert torch.allclose(g, p.grad, rtol=1e-4, atol=1e-6)
+
+
+def test_an_energy_batch_draws_a_second_run_and_its_shards_carry_it():
+    w = cut_windows([carry_episode(i, 60) for i in range(4)], length=20, stride=10)
+    torch.manual_seed(0)
+    net = VRNN(VRNNConfig(embed_hidden=16, coder_hidden=32, rnn_hidden=16, history=5, length=20))
+    net.set_normalization(**fit_normalization(w))
+    idx = np.arange(len(w))
+    gen = torch.Generator().manual_seed(0)
+    batch = Batch.draw(w, idx, net.config, gen, rollout=True, energy=True)
+    plain = Batch.draw(w, idx, net.config, torch.Generator().manual_seed(0), rollout=True)
+    assert plain.rollout_noise2 is None and batch.rollout_noise2 is not None
+    assert torch.equal(batch.rollout_noise, plain.rollout_noise)  # the first draw is the same
+    assert not torch.equal(batch.rollout_noise2, batch.rollout_noise)
+    with torch.no_grad():
+        whole = batch.rollout_error(net)
+        parts = torch.cat([s.rollout_error(net) for s in batch.shards(3)])
+        one = plain.rollout_error(net)
+    assert torch.allclose(parts, whole, rtol=1e-5)
+    full = whole > 0
+    assert full.any() and not torch.allclose(whole[full], one[full].sqrt())  # two runs, not one
 
 
 def test_same_seed_same_run_and_outputs(dataset, tmp_path):

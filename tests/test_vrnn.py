@@ -359,6 +359,30 @@ def test_free_running_error_is_the_prediction_paths_error():
     assert float(got[0]) == pytest.approx(want, rel=1e-3)
     assert float(none[0]) == 0.0  # a padded window has no free-running error
 
+    # the energy score of two runs, from the fast path's futures: with e_a, e_b each run's
+    # scaled error vector, (|e_a| + |e_b|) / 2 - |e_a - e_b| / 2
+    noise2 = 4.0 * model.noise(1, cfg.length - cfg.history, rng=5)  # a run that differs
+    future2 = model.rollout(hist, ep.scenario, 1, cfg.length - cfg.history, noise=noise2)[0]
+
+    def error(fut):
+        p = np.concatenate([truth[:1], cs(fut)])
+        dc = (np.diff(p, axis=0) - np.diff(truth, axis=0)) / std
+        return np.concatenate([dc, (p[1:, :2] - truth[1:, :2]) / 10.0], 1).ravel()
+
+    ea, eb = error(future), error(future2)
+    energy = 0.5 * (np.linalg.norm(ea) + np.linalg.norm(eb)) - 0.5 * np.linalg.norm(ea - eb)
+    assert np.linalg.norm(ea - eb) > 0.02 * energy  # the two runs differ
+    with torch.no_grad():
+        full = torch.ones(1, cfg.length)
+        n1, n2 = torch.from_numpy(noise), torch.from_numpy(noise2)
+        got2 = model.net.rollout_terms(x, *args, full, n1, n2)
+        same = model.net.rollout_terms(x, *args, full, n1, n1)
+        padded2 = model.net.rollout_terms(x, *args, padded, n1, n2)
+    assert float(got2[0]) == pytest.approx(energy, rel=1e-3)
+    # one run twice: the score is the norm of its error, the square root of the squared one
+    assert float(same[0]) == pytest.approx(float(np.sqrt(want)), rel=1e-3)
+    assert float(padded2[0]) == 0.0
+
 
 def test_checkpoint_round_trip(tmp_path):
     model = random_model()

@@ -5,8 +5,9 @@ Steps (each timed, each writing JSON under ``OUT``):
 1. the default synthetic dataset (built, or resumed, in ``--data``; ``OUT/dataset`` by default),
 2. the motion model: the checkpoint shipped with cocarry, or one trained now (``--train``:
    the ``fast`` preset of :mod:`cocarry.models.training_config`, meant to take at most 10
-   minutes on 2 cores, then fine-tuned on its free-running error with the ``rollout`` preset,
-   about 2.5 minutes more, as the shipped model was),
+   minutes on 2 cores, then fine-tuned on its free-running error with the ``rollout`` preset
+   and on the energy score of two free runs with the ``energy`` preset, about 7 minutes more,
+   as the shipped model was),
 3. Table I: plans against ground truth (no human in the loop), centralized RRT vs VRNN (the
    shipped model, and the paper's own model as ``VRNN-paper``, each beside an RRT scored at
    its frame step) vs the joint co-policies (``Diffusion``, ``Diffusion-H`` and ``BC``, the
@@ -121,7 +122,7 @@ class Settings:
     copolicy_start_every: int = 300
     copolicy_episodes_per_cell: int = 5  # Table III: their episodes take 10 plans per second
     train_epochs: int | None = None  # --train: the fast preset's epochs (None: the preset's)
-    finetune_epochs: int | None = None  # --train: the rollout preset's epochs (None: its own)
+    finetune_epochs: int | None = None  # --train: both fine-tunings' epochs (None: their own)
 
     @classmethod
     def make(cls, quick: bool = False, **kw: Any) -> Settings:
@@ -321,6 +322,11 @@ def reproduce(
                     "rollout",
                     {"epochs": settings.finetune_epochs, "init": str(out / "train")},
                 ),
+                (
+                    "spread",
+                    "energy",
+                    {"epochs": settings.finetune_epochs, "init": str(out / "finetune")},
+                ),
             )
             for run, preset, changes in stages:
                 train(
@@ -332,7 +338,7 @@ def reproduce(
                     progress=progress,
                     figure=training_futures_figure,
                 )
-        model = str(out / "finetune")
+        model = str(out / "spread")
     motion = load_model(model)
     planners = _model_spec(model, PLANNERS)
 

@@ -36,9 +36,13 @@ its first H steps as prediction does (:meth:`~cocarry.models.vrnn.VRNN.rollout_t
 paper's recurrence, in which predictions replace the inputs after H steps) and adds that
 weight times the error per predicted step, also to the validation loss; autograd
 differentiates it, and a step takes about 4.5 times as long (``benchmarks/bench_training.py``).
-``init`` starts from a checkpoint's weights and standardisation instead of fresh ones. The
-preset ``rollout`` fine-tunes the shipped model that way, and the shipped model is its result
-on the default dataset (what it changed: ``docs/experiments.md``).
+That error is the squared error of one sampled rollout (``rollout_score: squared``), which
+also charges the samples' spread and so narrows it, or the energy score of two
+(``rollout_score: energy``), a proper score that does not. ``init`` starts from a checkpoint's
+weights and standardisation instead of fresh ones. The preset ``rollout`` fine-tunes a model
+with the squared error and the preset ``energy`` with the energy score; the shipped model is
+the first and then the second run on the default dataset (what each changed:
+``docs/experiments.md``).
 
 Throughput. The recurrence runs in numba kernels with a hand-written backward pass
 (:mod:`cocarry.models.bptt`), and each batch in ``shards`` parts on as many threads
@@ -163,6 +167,7 @@ def validation_loss(
     (the reconstruction already weighted, the free-running error not)."""
     gen = torch.Generator().manual_seed(seed)
     rollout = config.rollout_weight > 0
+    energy = config.rollout_score == "energy"
 
     def sums(b: Batch) -> tuple[float, float, float]:
         with torch.no_grad():  # grad mode is per thread: the pool's threads need it set
@@ -172,7 +177,7 @@ def validation_loss(
 
     recon = kl = steps = free = predicted = 0.0
     for idx in _batches(len(windows), config.batch_size):
-        batch = Batch.draw(windows, idx, config.model, gen, rollout)
+        batch = Batch.draw(windows, idx, config.model, gen, rollout, energy)
         shards = batch.shards(config.shards) if pool is not None else [batch]
         for r, k, e in pool.map(sums, shards) if pool is not None else map(sums, shards):
             recon, kl, free = recon + config.recon_weight * r, kl + k, free + e
@@ -258,6 +263,7 @@ class Batch:
     mask: torch.Tensor
     noise: torch.Tensor
     rollout_noise: torch.Tensor | None = None
+    rollout_noise2: torch.Tensor | None = None  # the energy score's second draw
     poses: torch.Tensor | None = None
     goal: torch.Tensor | None = None
     obstacles: torch.Tensor | None = None
@@ -270,15 +276,19 @@ class Batch:
         config: VRNNConfig,
         gen: torch.Generator,
         rollout: bool,
+        energy: bool = False,
     ) -> Batch:
         """Rows ``idx`` of ``windows`` with fresh noise from ``gen`` (the rollouts' draws,
-        and the windows' poses and scenes, only with ``rollout``)."""
+        and the windows' poses and scenes, only with ``rollout``; a second draw for the
+        energy score with ``energy``)."""
         x = torch.from_numpy(windows.x[idx])
         noise = torch.randn((len(idx), x.shape[1], config.z_dim), generator=gen)
         batch = cls(x, torch.from_numpy(windows.mask[idx]), noise)
         if rollout:
             steps = config.length - config.history
             batch.rollout_noise = torch.randn((len(idx), steps, config.z_dim), generator=gen)
+            if energy:
+                batch.rollout_noise2 = torch.randn((len(idx), steps, config.z_dim), generator=gen)
             batch.poses = torch.from_numpy(windows.poses[idx])
             batch.goal = torch.from_numpy(windows.goal[idx])
             batch.obstacles = torch.from_numpy(windows.obstacles[idx])
@@ -296,6 +306,7 @@ class Batch:
                 self.mask.chunk(n)[i],
                 self.noise.chunk(n)[i],
                 piece(self.rollout_noise, i),
+                piece(self.rollout_noise2, i),
                 piece(self.poses, i),
                 piece(self.goal, i),
                 piece(self.obstacles, i),
@@ -311,7 +322,13 @@ class Batch:
         if self.goal is None or self.obstacles is None:
             return None
         return net.rollout_terms(
-            self.x, self.poses, self.goal, self.obstacles, self.mask, self.rollout_noise
+            self.x,
+            self.poses,
+            self.goal,
+            self.obstacles,
+            self.mask,
+            self.rollout_noise,
+            self.rollout_noise2,
         )
 
     def predicted_steps(self, config: VRNNConfig) -> float:
@@ -389,7 +406,7 @@ def _train_epoch(
     w = config.rollout_weight
     for idx in batches:
         beta = beta_at(step, total_steps, config.beta_cycles, config.beta_ramp)
-        batch = Batch.draw(windows, idx, config.model, gen, w > 0)
+        batch = Batch.draw(windows, idx, config.model, gen, w > 0, config.rollout_score == "energy")
         r, k, e, grads = batch_gradient(net, params, batch, config, beta, pool)
         for p, g in zip(params, grads, strict=True):
             p.grad = g

@@ -20,7 +20,7 @@ from typing import Any
 from cocarry.io.userfiles import load_yaml_file
 from cocarry.models import features as feat
 from cocarry.models.config_fields import check_ints, check_ranges, known_values, opt, yaml_lines
-from cocarry.models.vrnn import VRNNConfig
+from cocarry.models.vrnn import ROLLOUT_SCORES, VRNNConfig
 
 MODEL_HELP = {
     "x_dim": "input features per step (fixed: 8)",
@@ -56,6 +56,13 @@ class TrainConfig:
         0.0,
         "weight of the free-running error (the paper's recurrence: predictions fed back "
         "after H steps) beside the ELBO; 0: the ELBO alone",
+    )
+    rollout_score: str = opt(
+        "squared",
+        "how a free run is scored: 'squared', the squared error of one sampled rollout (it "
+        "also charges the samples' spread, so it narrows them); 'energy', the energy score "
+        "of two (a proper score: the expected error less half the samples' distance, "
+        "lowest when the samples spread as the data do)",
     )
     init: str = opt(
         "",
@@ -107,6 +114,11 @@ class TrainConfig:
         if self.lr_schedule not in ("plateau", "cosine"):
             raise ValueError(
                 f"config 'lr_schedule' must be 'plateau' or 'cosine', got {self.lr_schedule!r}"
+            )
+        if self.rollout_score not in ROLLOUT_SCORES:
+            raise ValueError(
+                f"config 'rollout_score' must be one of {ROLLOUT_SCORES}, got "
+                f"{self.rollout_score!r}"
             )
         check_ints(self, ("figure_every", "seed"), 0)
         if not isinstance(self.init, str):

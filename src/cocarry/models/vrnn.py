@@ -46,6 +46,7 @@ from cocarry.models import features as feat
 
 # the position error's unit in the free-running loss (px): a 10 px error weighs as much as a
 # predicted change one standard deviation off
+ROLLOUT_SCORES = ("squared", "energy")  # TrainConfig.rollout_score (see VRNN.rollout_terms)
 ROLLOUT_POSITION_PX = 10.0
 
 
@@ -217,32 +218,56 @@ class VRNN(nn.Module):
         obstacles: torch.Tensor,
         mask: torch.Tensor,
         noise: torch.Tensor,
+        noise2: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Per-window free-running error (B,), zero for windows with padding (``mask`` (B, T)
         not all 1): encode the first H steps of the raw features ``x`` (B, T, 8) as
         prediction does, roll the T - H later steps out from the prior with ``noise``
-        (B, T - H, z), and sum over those steps the squared error of each predicted change
-        [dx, dy, d cos, d sin] (in units of the inputs' standard deviations) plus that of the
-        predicted position (in units of ``ROLLOUT_POSITION_PX``) against ``poses``
-        (B, T + 1, 3), the window's poses at model steps. ``goal`` (B, 2) and ``obstacles``
-        (B, K, 2, inf where a scene has fewer) are the windows' scenes. This is the
-        paper's recurrence, in which predictions replace the inputs after H steps; the ELBO
-        of :meth:`elbo_terms` teaches one step at a time and lets small biases of the
-        predicted change add up over a rollout (``docs/experiments.md``)."""
+        (B, T - H, z), and compare with ``poses`` (B, T + 1, 3), the window's poses at model
+        steps, each step's predicted change [dx, dy, d cos, d sin] (in units of the inputs'
+        standard deviations) and predicted position (in units of ``ROLLOUT_POSITION_PX``).
+        ``goal`` (B, 2) and ``obstacles`` (B, K, 2, inf where a scene has fewer) are the
+        windows' scenes. This is the paper's recurrence, in which predictions replace the
+        inputs after H steps; the ELBO of :meth:`elbo_terms` teaches one step at a time and
+        lets small biases of the predicted change add up over a rollout
+        (``docs/experiments.md``).
+
+        Without ``noise2``: the squared error of that rollout, summed over the steps. With
+        ``noise2`` (a second draw, shaped as ``noise``): the energy score of the two rollouts
+        a, b against the truth t, each the vector of those scaled terms over all steps,
+        (|a - t| + |b - t|) / 2 - |a - b| / 2 (Euclidean norms); unlike the squared error it
+        does not reward narrowing the samples, and it is lowest, in expectation, when they
+        spread as the data do."""
         hist = self.config.history
         h = self.encode_means(x[:, :hist])
         last = poses[:, hist]
         state = torch.cat(
             [last[:, :2], last[:, 2:3].cos(), last[:, 2:3].sin(), x[:, hist - 1, :4]], -1
         )
-        pred = self.free_run(h, state, goal, obstacles, noise)
         truth = torch.cat([poses[..., :2], poses[..., 2:3].cos(), poses[..., 2:3].sin()], -1)
         truth = truth[:, hist:]
-        change = torch.diff(torch.cat([truth[:, :1], pred], 1), dim=1)
-        err = ((change - torch.diff(truth, dim=1)) / self.x_std[:4]) ** 2
-        pos = ((pred[..., :2] - truth[:, 1:, :2]) / ROLLOUT_POSITION_PX) ** 2
-        full = (mask.min(dim=1).values > 0).to(err.dtype)
-        return (err.sum((1, 2)) + pos.sum((1, 2))) * full
+
+        def terms(pred: torch.Tensor) -> torch.Tensor:
+            """(B, T - H, 6): the change and position of each predicted step, unscaled."""
+            change = torch.diff(torch.cat([truth[:, :1], pred], 1), dim=1)
+            return torch.cat([change, pred[..., :2]], -1)
+
+        scale = torch.cat([self.x_std[:4], torch.full((2,), ROLLOUT_POSITION_PX)])
+
+        def gap(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+            return (u - v) / scale
+
+        target = terms(truth[:, 1:])
+        a = terms(self.free_run(h, state, goal, obstacles, noise))
+        full = (mask.min(dim=1).values > 0).to(a.dtype)
+        if noise2 is None:
+            return (gap(a, target) ** 2).sum((1, 2)) * full
+        b = terms(self.free_run(h, state, goal, obstacles, noise2))
+
+        def dist(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+            return gap(u, v).flatten(1).norm(dim=1)
+
+        return (0.5 * (dist(a, target) + dist(b, target)) - 0.5 * dist(a, b)) * full
 
     # -- prediction (reference implementation; see fast.py for the planner's path) ----------
 

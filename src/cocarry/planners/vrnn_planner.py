@@ -57,11 +57,11 @@ defaults"):
   unless another candidate scores clearly better.
 - ``rotation_penalty`` 0 (off): charging turns made plans turn like people's but collided more
   in tight scenarios.
-- ``effort`` 0.8, ``effort_tau_s`` 0.3 s and ``doubt_px`` 15 (``pace="person"``): with the
+- ``effort`` 0.8, ``effort_tau_s`` 0.3 s and ``doubt_px`` 30 (``pace="person"``): with the
   developers' simulated people and the shipped model these bring the team closest to the
-  demonstrations' pace and variation (``docs/experiments.md``, 2026-12-24: set again when the
-  model was fine-tuned on its free-running error); the timing defaults are the
-  demonstrations' own (:mod:`~cocarry.planners.human_timing`).
+  demonstrations' pace and variation (``docs/experiments.md``, 2026-12-24: ``doubt_px`` set
+  again each time the model was fine-tuned, as its candidates' spread changed); the timing
+  defaults are the demonstrations' own (:mod:`~cocarry.planners.human_timing`).
 
 Real time (``realtime=True``, the ``vrnn`` partner). Planning runs apart from control: ``act``
 records the pose, hands the history to a worker thread
@@ -173,7 +173,7 @@ class PlannerConfig:
     start_latency_s: float = START_LATENCY_S  # pace "person": mean reaction time [s]
     hesitation_rate: float = SPELL_RATE  # pace "person": idle spells per second [1/s]
     hesitation_s: float = SPELL_S  # pace "person": mean idle-spell length [s]
-    doubt_px: float = 15.0  # pace "person": candidates' spread above which it holds back [px]
+    doubt_px: float = 30.0  # pace "person": candidates' spread above which it holds back [px]
     kp: Any = TRACKING_KP
     heading_limit: float = 0.35  # rad: the waypoint's heading error is clipped to this (docstring)
     model: str | None = (

@@ -1,11 +1,12 @@
 # Fine-tuning in the paper's recurrence (cocarry train --config rollout): start from the shipped
 # model and train a few epochs on the ELBO plus the free-running error, in which the model's
 # predictions replace its inputs after H steps. Trained on the ELBO alone, the model's futures
-# speed up by about a third over 3 s; this makes them keep the demonstrations' pace. The
-# shipped model is this preset run on the default dataset (cocarry data build --seed 0) from the
-# checkpoint shipped before it (git 15838bd, src/cocarry/checkpoints/vrnn_default.pt); its meta
-# records that one's under "init". Measurements: docs/experiments.md. Keys not set here keep the
-# defaults; pass init: RUN to fine-tune your own run.
+# speed up by about a third over 3 s; this makes them keep the demonstrations' pace. This
+# preset run on the default dataset (cocarry data build --seed 0) from the checkpoint shipped
+# before it (git 15838bd, src/cocarry/checkpoints/vrnn_default.pt) was the shipped model until
+# the preset `energy` fine-tuned it further (git eb1c729 has it). Measurements:
+# docs/experiments.md. Keys not set here keep the defaults; pass init: RUN to fine-tune your own
+# run.
 init: default
 rollout_weight: 1.0
 epochs: 8
