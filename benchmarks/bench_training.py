@@ -11,7 +11,9 @@ architecture on synthetic windows (the cost does not depend on the values):
 - ``bs128_shards2``, ``bs256_shards2``: larger batches in two shards;
 - ``bs64_shards2_rollout``: as ``bs64_shards2`` with the free-running error weighted
   (``rollout_weight`` > 0: the preset ``rollout``), whose 90-step rollouts autograd
-  differentiates.
+  differentiates;
+- ``bs64_shards2_energy``: the same with the energy score of two rollouts per window
+  (``rollout_score: energy``: the preset ``energy``).
 
 ``ms_per_window`` is the median step time over the batch size; ``epoch_s_default_data`` what
 that makes one epoch of the default dataset's 4250 training windows (validation not counted).
@@ -21,7 +23,10 @@ Measured on this project's 2-core machine with the numba recurrence
 (:mod:`cocarry.models.bptt`), against autograd through the same loop before it:
 bs64_1thread 3.5 ms per window (7.1 before), bs64_shards2 1.9 (6.6), bs128_shards2 1.8 (4.2).
 With the free-running error (2026-12-24, same machine, one run): bs64_shards2 0.66 ms per
-window, bs64_shards2_rollout 3.05 (the preset ``rollout``'s 8 epochs took 2 min 20 s).
+window, bs64_shards2_rollout 3.05 (the preset ``rollout``'s 8 epochs took 2 min 20 s). With the
+energy score (later that day, one run of ``--repeats 4``, the machine slower: bs64_shards2 1.04
+ms): bs64_shards2_rollout 6.67, bs64_shards2_energy 9.83 ms per window, 1.5 times the squared
+error's cost (the preset ``energy``'s 4 epochs took 3 min 11 s to 4 min 16 s).
 Targets: bs64_shards2 at most 2.5 ms per window (an epoch of the default dataset in about
 10 s, so that the ``fast`` preset's 56 epochs fit in 10 minutes with validation).
 
@@ -34,6 +39,7 @@ import argparse
 import json
 import time
 from concurrent.futures import ThreadPoolExecutor
+from typing import Any
 
 import numpy as np
 import torch
@@ -43,13 +49,14 @@ from cocarry.models.training_config import TrainConfig
 from cocarry.models.vrnn import VRNN
 
 DEFAULT_TRAIN_WINDOWS = 4250
-VARIANTS = {  # name: (batch size, shards, torch intra-op threads, free-running error)
-    "bs64_1thread": (64, 1, 1, False),
-    "bs64_shards2": (64, 2, 1, False),
-    "bs128_torch2": (128, 1, 2, False),
-    "bs128_shards2": (128, 2, 1, False),
-    "bs256_shards2": (256, 2, 1, False),
-    "bs64_shards2_rollout": (64, 2, 1, True),
+VARIANTS = {  # name: (batch size, shards, torch intra-op threads, free-running score or None)
+    "bs64_1thread": (64, 1, 1, None),
+    "bs64_shards2": (64, 2, 1, None),
+    "bs128_torch2": (128, 1, 2, None),
+    "bs128_shards2": (128, 2, 1, None),
+    "bs256_shards2": (256, 2, 1, None),
+    "bs64_shards2_rollout": (64, 2, 1, "squared"),
+    "bs64_shards2_energy": (64, 2, 1, "energy"),
 }
 
 
@@ -69,12 +76,16 @@ def rollout_inputs(batch: int, config: TrainConfig) -> dict[str, torch.Tensor]:
 
 
 def time_steps(
-    batch: int, shards: int, threads: int, rollout: bool, repeats: int
-) -> dict[str, float]:
+    batch: int, shards: int, threads: int, rollout: str | None, repeats: int
+) -> dict[str, Any]:
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     config = TrainConfig(
-        recon_weight=40.0, batch_size=batch, shards=shards, rollout_weight=float(rollout)
+        recon_weight=40.0,
+        batch_size=batch,
+        shards=shards,
+        rollout_weight=float(rollout is not None),
+        rollout_score=rollout or "squared",
     )
     net = VRNN(config.model)
     params = list(net.parameters())
@@ -87,13 +98,14 @@ def time_steps(
         for i in range(repeats + 1):  # the first step warms up
             noise = torch.randn((batch, config.model.length, config.model.z_dim), generator=gen)
             b = Batch(x, mask, noise)
-            if rollout:
-                free = config.model.length - config.model.history
+            if rollout is not None:
+                free = (batch, config.model.length - config.model.history, config.model.z_dim)
                 b = Batch(
                     x,
                     mask,
                     noise,
-                    torch.randn((batch, free, config.model.z_dim), generator=gen),
+                    torch.randn(free, generator=gen),
+                    torch.randn(free, generator=gen) if rollout == "energy" else None,
                     **rollout_inputs(batch, config),
                 )
             t0 = time.perf_counter()
