@@ -44,9 +44,9 @@ from torch import nn
 from cocarry.models import bptt, layers
 from cocarry.models import features as feat
 
+ROLLOUT_SCORES = ("squared", "energy")  # TrainConfig.rollout_score (see VRNN.rollout_terms)
 # the position error's unit in the free-running loss (px): a 10 px error weighs as much as a
 # predicted change one standard deviation off
-ROLLOUT_SCORES = ("squared", "energy")  # TrainConfig.rollout_score (see VRNN.rollout_terms)
 ROLLOUT_POSITION_PX = 10.0
 
 
@@ -260,8 +260,9 @@ class VRNN(nn.Module):
         target = terms(truth[:, 1:])
         a = terms(self.free_run(h, state, goal, obstacles, noise))
         full = (mask.min(dim=1).values > 0).to(a.dtype)
-        if noise2 is None:
-            return (gap(a, target) ** 2).sum((1, 2)) * full
+        if noise2 is None:  # the changes' and the positions' sums apart, as the preset was trained
+            sq = gap(a, target) ** 2
+            return (sq[..., :4].sum((1, 2)) + sq[..., 4:].sum((1, 2))) * full
         b = terms(self.free_run(h, state, goal, obstacles, noise2))
 
         def dist(u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
