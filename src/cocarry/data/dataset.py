@@ -58,12 +58,15 @@ def create_dataset_dir(root: str | os.PathLike[str]) -> Path:
     return root
 
 
+def npz_files(folder: Path) -> list[Path]:
+    """The episode files (``*.npz``, not hidden) directly in ``folder``, sorted by name."""
+    return sorted(p for p in folder.glob("*.npz") if not p.name.startswith(".") and p.is_file())
+
+
 def episode_files(root: str | os.PathLike[str], split: str) -> list[Path]:
     """The split's episode files, sorted by name (an absent split is empty)."""
     d = split_dir(root, split)
-    if not d.is_dir():
-        return []
-    return sorted(p for p in d.glob("*.npz") if not p.name.startswith(".") and p.is_file())
+    return npz_files(d) if d.is_dir() else []
 
 
 def add_episode(root: str | os.PathLike[str], split: str, ep: Episode, prefix: str = "ep") -> Path:
@@ -118,14 +121,21 @@ def load_split(
     skip_bad: bool = False,
     bad: list[EpisodeError] | None = None,
 ) -> list[Episode]:
-    """Load every episode of ``split`` in file-name order.
+    """Load every episode of ``split`` in file-name order (:func:`load_files`)."""
+    return load_files(episode_files(root, split), skip_bad, bad)
+
+
+def load_files(
+    files: Iterable[Path], skip_bad: bool = False, bad: list[EpisodeError] | None = None
+) -> list[Episode]:
+    """Load the episode ``files`` in their order.
 
     With ``skip_bad=False`` the first bad file raises its :class:`EpisodeError` (which names
     it). With ``skip_bad=True`` each bad file is logged as a warning and appended to ``bad``
     (if given; ``err.path`` is the file), and the rest are returned.
     """
     episodes = []
-    for path in episode_files(root, split):
+    for path in files:
         try:
             episodes.append(load_episode(path))
         except EpisodeError as exc:

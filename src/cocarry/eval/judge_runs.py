@@ -29,8 +29,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from cocarry.data.dataset import load_split
-from cocarry.data.episode import Episode, EpisodeError, load_episode
+from cocarry.data.dataset import load_files, load_split, npz_files
+from cocarry.data.episode import Episode, EpisodeError
 from cocarry.eval.humanlike import human_likeness
 from cocarry.eval.scenarios import dataset_split
 
@@ -52,21 +52,12 @@ def episode_dir(path: Path) -> Path:
 def load_runs(
     path: Path, skip_bad: bool = False, bad: list[EpisodeError] | None = None
 ) -> list[Episode]:
-    """Every episode file (``*.npz``) of :func:`episode_dir` of ``path``, in file-name order.
-    A corrupt file raises its :class:`EpisodeError` (which names it) unless ``skip_bad``;
-    then it is appended to ``bad`` and left out. ValueError naming the directory when it holds
-    no episode."""
+    """Every episode file of :func:`episode_dir` of ``path``, in file-name order
+    (:func:`~cocarry.data.dataset.load_files`: a corrupt file raises its
+    :class:`EpisodeError`, which names it, unless ``skip_bad``; then it goes to ``bad``).
+    ValueError naming the directory when it holds no episode."""
     folder = episode_dir(path)
-    files = sorted(p for p in folder.glob("*.npz") if p.is_file() and not p.name.startswith("."))
-    episodes = []
-    for f in files:
-        try:
-            episodes.append(load_episode(f))
-        except EpisodeError as exc:
-            if not skip_bad:
-                raise
-            if bad is not None:
-                bad.append(exc)
+    episodes = load_files(npz_files(folder), skip_bad, bad)
     if not episodes:
         raise ValueError(f"{folder}: no episode files (*.npz) to judge")
     return episodes

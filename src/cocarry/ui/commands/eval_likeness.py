@@ -105,8 +105,6 @@ def run(args: argparse.Namespace) -> int:
     bad: list[EpisodeError] = []
     source, reference = load_reference(args.reference, args.data, args.skip_bad, bad)
     groups = {name: load_runs(path, args.skip_bad, bad) for name, path in args.runs}
-    if min(len(reference), *(len(g) for g in groups.values())) < 2:
-        raise ValueError("the classifier needs at least 2 episodes in the reference and each group")
     result = {
         "reference": {"source": source, "episodes": len(reference)},
         "seed": args.seed,
