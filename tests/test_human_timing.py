@@ -78,7 +78,7 @@ def test_pace_person_reacts_late_pushes_below_full_strength_and_hesitates(random
     person = person_run(
         random_model, 4, pace="person", effort=0.6, start_latency_s=0.5, hesitation_rate=0.5
     )
-    lead = person_run(random_model, 4)
+    lead = person_run(random_model, 4, pace="lead")
     strength = np.hypot(person[:, 0], person[:, 1])
     assert np.all(strength[: round(0.6 * 0.5 / FRAME)] == 0.0)  # the reaction time
     assert np.hypot(lead[0, 0], lead[0, 1]) == pytest.approx(1.0)  # lead pushes at once

@@ -60,7 +60,9 @@ def obs_at(step: int, pose=SC.table_init, partner_force=None) -> dict:
 
 
 def realtime_planner(model, **options) -> VRNNPlanner:
-    cfg = PlannerConfig(realtime=True, n_candidates=8, **options)
+    """A real-time planner at the full-strength pace (no reaction time or idle spells, so
+    every action shows whether it tracks a plan or complies)."""
+    cfg = PlannerConfig(realtime=True, n_candidates=8, pace="lead", **options)
     planner = VRNNPlanner("robot", np.random.default_rng(0), cfg, model=model)
     model.blocking = (
         True  # warm-up (made above) passes; every cycle from here on waits for the gate
@@ -134,6 +136,7 @@ def test_a_plan_is_never_tracked_past_its_horizon(gated):
         lookahead_s=0.5,
         plan_every=1000,
         partner_force="sensor",
+        pace="lead",
     )
     p = VRNNPlanner("robot", np.random.default_rng(0), cfg, model=gated)
     p.reset(SC.to_dict())

@@ -61,7 +61,8 @@ def test_quick_reproduce_writes_a_complete_report_and_repeats_itself(tmp_path, c
         for planner in PLANNERS
         for human in ("simulated", "paper-human", "playback")
     }
-    assert metrics["planners"]["VRNN-paper"] == "vrnn-offline?model=paper"
+    assert metrics["planners"]["VRNN"] == "vrnn-offline?pace=lead"  # the paper's planner
+    assert metrics["planners"]["VRNN-paper"] == "vrnn-offline?pace=lead&model=paper"
     assert metrics["planners"]["Diffusion-H"] == "diffusion-h-offline"
     assert metrics["planners"]["VRNN-person"] == "vrnn-offline?pace=person"
     assert metrics["planners"]["Dec-RRT-hesitating"].endswith("&hesitate=true")

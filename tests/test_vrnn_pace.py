@@ -110,7 +110,7 @@ def test_vrnn_offline_with_pace_model_is_deterministic(random_model):
 
 def test_pace_option_from_the_spec_and_checked():
     planner = make_partner("vrnn-offline?pace=model", "robot", np.random.default_rng(0))
-    assert planner.config.pace == "model" and PlannerConfig().pace == "lead"
+    assert planner.config.pace == "model" and PlannerConfig().pace == "person"
     for spec in ("vrnn-offline?pace=fast", "vrnn?pace=fast"):
         with pytest.raises((ValueError, PartnerError), match="option pace must be one of"):
             make_partner(spec, "robot", np.random.default_rng(0))

@@ -130,7 +130,7 @@ def test_same_seed_same_plans(random_model):
 
 
 def test_team_allocation_gives_each_end_its_share(random_model):
-    cfg = PlannerConfig(realtime=False, n_candidates=8, allocation="team")
+    cfg = PlannerConfig(realtime=False, n_candidates=8, allocation="team", pace="lead")
     robot = VRNNPlanner("robot", np.random.default_rng(3), cfg, model=random_model)
     human = VRNNPlanner("human", np.random.default_rng(3), cfg, model=random_model)
     for p in (robot, human):

@@ -14,10 +14,11 @@ Steps (each timed, each writing JSON under ``OUT``):
    shipped checkpoints of :mod:`cocarry.models.copolicy`, rolled in closed loop and scored at
    their policy step beside an RRT at that step), on the ``test_holdout`` and ``unseen_map``
    splits (:mod:`cocarry.eval.plans`),
-4. Table III: success rate and time to completion with a human partner, Dec-RRT vs VRNN vs
-   VRNN-paper vs the co-policies (``diffusion-offline``, ``diffusion-h-offline``,
-   ``bc-offline``) vs the human-like settings of the paper's planners (``VRNN-person``:
-   ``pace=person``; ``Dec-RRT-hesitating``: ``hesitate=true``), on the holdout and unseen
+4. Table III: success rate and time to completion with a human partner, Dec-RRT vs VRNN and
+   VRNN-paper (the paper's planner, pushing at full strength: ``pace=lead``) vs the
+   co-policies (``diffusion-offline``, ``diffusion-h-offline``, ``bc-offline``) vs the
+   human-like settings of the paper's planners (``VRNN-person``: ``pace=person``, the
+   planner's default; ``Dec-RRT-hesitating``: ``hesitate=true``), on the holdout and unseen
    demonstrations' scenarios, with two families of simulated people (``sim-human``:
    strangers, never in the training pairs; ``paper-human``: intent from the paper's model of
    real people) and with data playback of the demonstrators' human-side actions,
@@ -72,9 +73,11 @@ SPLITS = dict(SPLIT_ALIASES)
 PLANNERS = {
     "Dec-RRT": "rrt-offline?max_checks=2000&initial_max_checks=60000"
     "&budget=60&initial_budget=60&replan_every=5",
-    "VRNN": "vrnn-offline",
+    # the paper's planner pushes at full strength towards its waypoint (`pace=lead`; the
+    # planner's default is the human-like `pace=person`, reported as VRNN-person below)
+    "VRNN": "vrnn-offline?pace=lead",
     # the paper's own model, trained on real people (`model=paper`, cocarry.models.paper)
-    "VRNN-paper": "vrnn-offline?model=paper",
+    "VRNN-paper": "vrnn-offline?pace=lead&model=paper",
     # the joint co-policies (cocarry.planners.copolicy), their shipped checkpoints
     "Diffusion": "diffusion-offline",
     "Diffusion-H": "diffusion-h-offline",
@@ -83,7 +86,7 @@ PLANNERS = {
 # The paper's planners with a person's timing and, for the VRNN, strength (issue 22): the
 # behaviour the study protocol's conditions use (cocarry/studies/turing.yaml).
 HUMANLIKE = {
-    "VRNN-person": PLANNERS["VRNN"] + "?pace=person",
+    "VRNN-person": "vrnn-offline?pace=person",
     "Dec-RRT-hesitating": PLANNERS["Dec-RRT"] + "&hesitate=true",
 }
 PLANNERS.update(HUMANLIKE)

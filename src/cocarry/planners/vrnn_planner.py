@@ -20,8 +20,8 @@ Every ``plan_every`` frames the planner
    grasp-matrix allocation after subtracting the partner's force, sensed or estimated
    (:mod:`cocarry.planners.control`). How hard it pushes is ``pace``:
 
-   - ``"lead"`` (default): the whole wrench to the waypoint, normalised by ``normalize``
-     (``"unit"``: always full strength);
+   - ``"lead"`` (the paper's planner): the whole wrench to the waypoint, normalised by
+     ``normalize`` (``"unit"``: always full strength);
    - ``"model"``: the force and torque it takes to move the table at the chosen future's own
      velocity (its step ``pace_ahead_s`` after the next frame), closing the gap with time
      constant ``pace_tau_s`` (:meth:`~cocarry.planners.control.EndController.act_pace`), less
@@ -29,9 +29,9 @@ Every ``plan_every`` frames the planner
      team then speeds up, slows and pauses as the sampled future does. ``pace_smooth_s`` > 0
      passes that target velocity through a first-order filter with that time constant, so a
      new plan (every ``plan_every`` frames) moves it gradually;
-   - ``"person"``: the direction of ``"lead"``, at a person's strength: ``effort`` times the
-     ratio of the chosen future's speed ``pace_ahead_s`` ahead to the table's speed now (at
-     least :data:`PERSON_MIN_SPEED`), through a first-order filter with time constant
+   - ``"person"`` (default): the direction of ``"lead"``, at a person's strength: ``effort``
+     times the ratio of the chosen future's speed ``pace_ahead_s`` ahead to the table's speed
+     now (at least :data:`PERSON_MIN_SPEED`), through a first-order filter with time constant
      ``effort_tau_s``, within [:data:`PERSON_MIN_STRENGTH`, 1]. The model's futures carry the
      team's present speed on, so the ratio says only whether the pair it learned from would
      speed up or slow down here; ``effort`` sets the level. Where the model is in doubt, the
@@ -57,6 +57,9 @@ defaults"):
   unless another candidate scores clearly better.
 - ``rotation_penalty`` 0 (off): charging turns made plans turn like people's but collided more
   in tight scenarios.
+- ``pace`` ``"person"``: with either family of simulated people it succeeds at least as often
+  as ``"lead"`` and moves far more like a pair of people (``docs/experiments.md``,
+  2026-12-24, "the default pace"); ``"lead"`` stays for the paper's experiments.
 - ``effort`` 0.8, ``effort_tau_s`` 0.3 s and ``doubt_px`` 30 (``pace="person"``): with the
   developers' simulated people and the shipped model these bring the team closest to the
   demonstrations' pace and variation (``docs/experiments.md``, 2026-12-24: ``doubt_px`` set
@@ -164,7 +167,7 @@ class PlannerConfig:
     allocation: Literal["end", "team"] = "end"  # "end": own end only; "team": co-planning share
     partner_force: ForceSource = "estimate"  # "estimate" (from the motion) or "sensor"
     normalize: Normalize = "unit"  # force normalisation (cocarry.planners.control), pace "lead"
-    pace: Literal["lead", "model", "person"] = "lead"  # how hard to push: docstring, step 4
+    pace: Literal["lead", "model", "person"] = "person"  # how hard to push: docstring, step 4
     pace_tau_s: float = 0.5  # pace "model": time constant of closing the gap to the plan's speed
     pace_ahead_s: float = 1.5  # pace "model": how far ahead on the plan its velocity is read
     pace_smooth_s: float = 0.0  # pace "model": first-order filter on the target velocity; 0 off

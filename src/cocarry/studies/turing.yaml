@@ -25,8 +25,9 @@ map_sets: [unseen, train]
 # second joystick; see `study run --confederate-device`). Names are never shown on screen.
 # Options follow a '?' as in any partner spec. Both planners have a person's timing here (a
 # reaction time before the first push, brief idle spells), so neither is told from a person
-# by never letting go; the VRNN also pushes at a person's strength (pace=person). Plain
-# `vrnn` and `rrt` are the paper's planners as published.
+# by never letting go; the VRNN also pushes at a person's strength (pace=person, its
+# default, named here so the protocol does not change with it). `vrnn?pace=lead` and plain
+# `rrt` are the paper's planners as published.
 conditions:
   vrnn: vrnn?pace=person
   rrt: rrt?hesitate=true
