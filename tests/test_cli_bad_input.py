@@ -309,6 +309,7 @@ HIL = [
     "--json",
     "{ok}/h.json",
 ]
+LIKENESS = ["eval", "likeness", "{ds}/test_holdout", "--reference", "{ds}/train"]
 PLANS = [
     "eval",
     "plans",
@@ -344,6 +345,9 @@ COUNTS = [
     (["reproduce", "--quick", "--out", "{ok}/rep"], "--episodes"),
     (["reproduce", "--quick", "--out", "{ok}/rep"], "--workers"),
     (["reproduce", "--quick", "--out", "{ok}/rep"], "--seed"),
+    (LIKENESS, "--folds"),
+    (LIKENESS, "--repeats"),
+    (LIKENESS, "--seed"),
 ]
 ZERO_OK = {"--seed", "--maps"}  # 0 is a valid seed and a valid number of figure maps
 FLOATS = {"--fps", "--scale"}  # 1.5 is valid there
@@ -354,7 +358,7 @@ BAD_COUNTS = [
     for argv, option in COUNTS
     for value in ("0", "-1", "1.5", "many")
     if not (value == "0" and option in ZERO_OK) and not (value == "1.5" and option in FLOATS)
-]
+] + [(LIKENESS, "--folds", "1")]  # one fold leaves nothing to hold out
 
 
 @pytest.mark.parametrize(

@@ -129,6 +129,8 @@ def test_same_seed_same_numbers_and_the_all_judge_is_the_plain_classifier():
     assert first["A"]["folds"] == 5 and first["A"]["n_robot"] == 20
     with pytest.raises(ValueError, match="needs >= 2"):
         judge_features(hh, {"C": robot[:1]})
+    with pytest.raises(ValueError, match="needs folds >= 2"):
+        judge_features(hh, {"A": robot}, folds=1)
 
 
 def test_the_report_shows_both_judges_beside_the_paper_and_the_top_features_direction():

@@ -167,6 +167,25 @@ def test_summary_and_spread():
         mj.spread_range(reference, "10-90")  # type: ignore[arg-type]
 
 
+def test_runs_outside_the_spread_against_peoples_own_share():
+    reference = np.arange(101.0)  # 5-95 %: 5..95
+    like_people = [*np.linspace(10.0, 90.0, 18), 2.0, 99.0]  # 2 of 20 outside: people's 10 %
+    t = mj.outside_test(like_people, reference)
+    assert t["outside"] == pytest.approx(0.1) and t["expected"] == pytest.approx(0.1)
+    assert t["within"] is True and t["p"] > 0.3
+    # the same median, a heavy tail: 6 of 20 outside is more than chance allows
+    tailed = [*np.linspace(30.0, 70.0, 14), *[120.0] * 6]
+    assert mj.within_spread(tailed, reference) is True  # the median rule misses it
+    t = mj.outside_test(tailed, reference)
+    assert t["outside"] == pytest.approx(0.3) and t["within"] is False
+    assert t["p"] == pytest.approx(0.011, abs=0.001)  # P(X >= 6), X ~ Binomial(20, 0.1)
+    iqr = mj.outside_test(tailed, reference, spread="iqr")
+    assert iqr["expected"] == pytest.approx(0.5) and iqr["outside"] == pytest.approx(0.3)
+    assert iqr["within"] is True  # fewer outside the IQR than people's own half
+    assert mj.outside_test([np.nan], reference) is None
+    assert mj.outside_test([1.0], [np.nan]) is None
+
+
 def test_groups_against_the_reference_and_the_report_section(demo, net, tmp_path):
     states = demo.all_states.copy()
     states[:, :2] += np.random.default_rng(2).normal(0.0, 4.0, (len(states), 2))
@@ -179,6 +198,8 @@ def test_groups_against_the_reference_and_the_report_section(demo, net, tmp_path
     assert g["human-human"]["within_reference_by_spread"] is None
     assert g["steady"]["within_reference"] is True and g["shaky"]["within_reference"] is False
     assert g["shaky"]["within_reference_by_spread"] == {"5-95": False, "iqr": False}
+    assert g["human-human"]["runs_outside"] is None
+    assert g["shaky"]["runs_outside"]["outside"] == 1.0 and not g["shaky"]["runs_outside"]["within"]
     assert g["steady"]["values"] == [pytest.approx(judged["reference_range"]["5-95"][0])]
     assert judged["reference_range"]["iqr"] == judged["reference_range"]["5-95"]  # two equal
     # the verdict follows the chosen rule, the other rule is reported beside it: with the
@@ -205,6 +226,8 @@ def test_groups_against_the_reference_and_the_report_section(demo, net, tmp_path
     assert "| reference | reference |" in rows["human-human"]
     assert "| yes | yes |" in rows["steady"] and "| no | no |" in rows["shaky"]
     assert "perceivable 0.625" in rows["steady"]
+    assert "100.0 % of runs (people: 10 %, p 0.010): no" in rows["shaky"]
+    assert "0.0 % of runs (people: 10 %, p 1.000): yes" in rows["steady"]
     assert "5-95 % (the verdict) | median within human-human IQR |" in table
     assert f"{g['shaky']['median']:.1f}" in rows["shaky"]
     report.motion_figure(metrics, tmp_path / "motion.png")

@@ -303,6 +303,8 @@ def judge_features(
     scores equal :func:`out_of_fold_probabilities` with the planner's fold generator.
     """
     hh = np.asarray(human_human, dtype=np.float64)
+    if folds < 2:
+        raise ValueError(f"human-likeness needs folds >= 2 (one held out), got {folds}")
     out: dict[str, dict[str, Any]] = {}
     for name, runs in robot_runs.items():
         i = planner_stream(name)

@@ -31,6 +31,14 @@ reference's own distribution often falls outside its IQR by chance, but seldom o
 5-95 % range, so "outside" means unlike people rather than unlucky (the rates at the group
 sizes ``reproduce`` uses: ``docs/experiments.md``). The IQR check is available
 (``spread="iqr"``) and stricter.
+
+The median says where a group's centre lies, not whether its runs spread as people's do: a
+planner that is smooth most of the time and jerky now and then has its median inside and a
+tail outside. :func:`outside_test` asks that second question: the share of the group's runs
+outside the reference's range, against the share of people's own runs that lie outside it
+(10 % for the 5-95 % range, 50 % for the IQR), by a one-sided binomial test; the runs lie
+within people's spread unless more of them lie outside than chance allows at
+:data:`OUTSIDE_ALPHA`. Both verdicts are reported.
 """
 
 from __future__ import annotations
@@ -46,6 +54,7 @@ from cocarry.models.paper import PaperMotionModel, PaperVRNN, trajectory_windows
 
 Spread = Literal["5-95", "iqr"]
 SPREADS: dict[Spread, tuple[float, float]] = {"5-95": (5.0, 95.0), "iqr": (25.0, 75.0)}
+OUTSIDE_ALPHA = 0.05  # outside_test: the level at which "more runs outside than people's" holds
 
 
 def judge_model(model: MotionModel | PaperVRNN | None = None) -> PaperVRNN:
@@ -136,6 +145,36 @@ def within_spread(
     return bool(lo <= float(np.median(v)) <= hi)
 
 
+def outside_test(
+    values: Sequence[float] | np.ndarray,
+    reference: Sequence[float] | np.ndarray,
+    spread: Spread = "5-95",
+) -> dict[str, Any] | None:
+    """How many of ``values`` lie outside the reference's ``spread`` range (module docstring):
+    ``outside`` (their share), ``expected`` (the share of the reference's own distribution
+    outside it: 0.1 for "5-95", 0.5 for "iqr"), ``p`` (one-sided binomial p-value of at least
+    that many outside, had the group been drawn from the reference) and ``within`` (``p`` >=
+    :data:`OUTSIDE_ALPHA`); None when either group has no scored trajectory."""
+    from scipy.stats import binomtest  # scipy's import is slow; only this needs it
+
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    ref = np.asarray(reference, dtype=np.float64)
+    if not len(v) or not np.isfinite(ref).any():
+        return None
+    lo, hi = spread_range(ref, spread)
+    n_out = int(((v < lo) | (v > hi)).sum())
+    low_q, high_q = SPREADS[spread]
+    expected = 1.0 - (high_q - low_q) / 100.0
+    p = float(binomtest(n_out, len(v), expected, alternative="greater").pvalue)
+    return {
+        "outside": n_out / len(v),
+        "expected": expected,
+        "p": p,
+        "within": p >= OUTSIDE_ALPHA,
+    }
+
+
 def judge_groups(
     groups: Mapping[str, Sequence[Episode]],
     reference: str,
@@ -146,9 +185,9 @@ def judge_groups(
     of the verdict), ``reference_range`` ([low, high] of the reference's range for every
     rule of :data:`SPREADS`; None if the reference has no score) and ``groups``: per name the
     :func:`summarise` keys, ``values`` (the per-trajectory scores, NaN as None),
-    ``within_reference`` (:func:`within_spread` against the reference under ``spread``) and
-    ``within_reference_by_spread`` (the same under every rule); both None for the reference
-    itself."""
+    ``within_reference`` (:func:`within_spread` against the reference under ``spread``),
+    ``within_reference_by_spread`` (the same under every rule) and ``runs_outside``
+    (:func:`outside_test` under ``spread``); all None for the reference itself."""
     if reference not in groups:
         raise ValueError(f"reference group {reference!r} is not among {list(groups)}")
     if spread not in SPREADS:
@@ -170,5 +209,6 @@ def judge_groups(
             "values": [float(x) if np.isfinite(x) else None for x in v],
             "within_reference": None if by_spread is None else by_spread[spread],
             "within_reference_by_spread": by_spread,
+            "runs_outside": None if name == reference else outside_test(v, ref, spread),
         }
     return out

@@ -314,6 +314,19 @@ def _classifier_auc(metrics: dict, group: str) -> str:
 MOTION_SPREADS = {"5-95": "5-95 %", "iqr": "IQR"}  # motion_judge spread -> column label
 
 
+def _runs_outside(test: dict | None, is_reference: bool) -> str:
+    """A group's :func:`~cocarry.eval.motion_judge.outside_test` as a table cell."""
+    if is_reference:
+        return "reference"
+    if not test:
+        return "n/a"
+    verdict = "yes" if test["within"] else "no"
+    return (
+        f"{100 * test['outside']:.1f} % of runs (people: {100 * test['expected']:.0f} %, "
+        f"p {test['p']:.3f}): {verdict}"
+    )
+
+
 def _motion_judge(metrics: dict) -> str:
     judge = metrics["motion_judge"]
     ref, verdict = judge["reference"], judge["spread"]
@@ -333,6 +346,7 @@ def _motion_judge(metrics: dict) -> str:
                     else {True: "yes", False: "no", None: "n/a"}[by_spread.get(k)]
                     for k in MOTION_SPREADS
                 ),
+                _runs_outside(g.get("runs_outside"), name == ref),
                 _classifier_auc(metrics, name),
             ]
         )
@@ -347,6 +361,7 @@ def _motion_judge(metrics: dict) -> str:
                 f"median within {ref} {label}" + (" (the verdict)" if k == verdict else "")
                 for k, label in MOTION_SPREADS.items()
             ),
+            f"runs outside {ref} {MOTION_SPREADS[verdict]} (binomial p): within its spread",
             "classifier AUC",
         ],
         rows,
@@ -702,6 +717,9 @@ pairs moved. Human-human: the demonstrations of the test splits; each planner: i
 runs with simulated people on the same scenarios. The verdict: a group is within the
 human-human spread when its median lies inside the demonstrations' 5-95 % range (a small group
 of people's own trajectories seldom misses it by chance); the stricter IQR check is beside it.
+The median says where a group's centre lies; whether its runs spread as people's do is the
+next column: the share of its runs outside that range, against the 10 % of people's own, by a
+one-sided binomial test (within the spread unless more lie outside than chance allows at 5 %).
 
 {_motion_judge(metrics)}
 

@@ -33,6 +33,14 @@ def positive_int(text: str) -> int:
     return value
 
 
+def fold_count(text: str) -> int:
+    """An integer >= 2: cross-validation folds (one is held out while the others train)."""
+    value = _integer(text)
+    if value < 2:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 2, got {text!r}")
+    return value
+
+
 def non_negative_int(text: str) -> int:
     """An integer >= 0 (seeds: numpy refuses negative ones)."""
     value = _integer(text)

@@ -32,7 +32,7 @@ import argparse
 import json
 from pathlib import Path
 
-from cocarry.ui.args import non_negative_int, output_file, positive_int
+from cocarry.ui.args import fold_count, non_negative_int, output_file, positive_int
 
 
 def _group(text: str) -> tuple[str, Path]:
@@ -74,7 +74,7 @@ def add_likeness(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=non_negative_int, default=0, help="folds and permutations")
     p.add_argument(
-        "--folds", type=positive_int, default=5, help="cross-validation folds (default 5)"
+        "--folds", type=fold_count, default=5, help="cross-validation folds, >= 2 (default 5)"
     )
     p.add_argument(
         "--repeats",
