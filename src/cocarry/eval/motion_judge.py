@@ -136,13 +136,27 @@ def within_spread(
 ) -> bool | None:
     """Whether the median of ``values`` lies inside the reference's ``spread`` range (bounds
     included; module docstring); None when either group has no scored trajectory."""
+    scored = _scored_in_range(values, reference, spread)
+    if scored is None:
+        return None
+    v, lo, hi = scored
+    return bool(lo <= float(np.median(v)) <= hi)
+
+
+def _scored_in_range(
+    values: Sequence[float] | np.ndarray,
+    reference: Sequence[float] | np.ndarray,
+    spread: Spread,
+) -> tuple[np.ndarray, float, float] | None:
+    """(the scored ``values``, low, high of the reference's ``spread`` range), or None when
+    either group has no scored trajectory."""
     v = np.asarray(values, dtype=np.float64)
     v = v[np.isfinite(v)]
     ref = np.asarray(reference, dtype=np.float64)
     if not len(v) or not np.isfinite(ref).any():
         return None
     lo, hi = spread_range(ref, spread)
-    return bool(lo <= float(np.median(v)) <= hi)
+    return v, lo, hi
 
 
 def outside_test(
@@ -157,12 +171,10 @@ def outside_test(
     :data:`OUTSIDE_ALPHA`); None when either group has no scored trajectory."""
     from scipy.stats import binomtest  # scipy's import is slow; only this needs it
 
-    v = np.asarray(values, dtype=np.float64)
-    v = v[np.isfinite(v)]
-    ref = np.asarray(reference, dtype=np.float64)
-    if not len(v) or not np.isfinite(ref).any():
+    scored = _scored_in_range(values, reference, spread)
+    if scored is None:
         return None
-    lo, hi = spread_range(ref, spread)
+    v, lo, hi = scored
     n_out = int(((v < lo) | (v > hi)).sum())
     low_q, high_q = SPREADS[spread]
     expected = 1.0 - (high_q - low_q) / 100.0
