@@ -224,8 +224,10 @@ def test_an_energy_batch_draws_a_second_run_and_its_shards_carry_it():
     net.set_normalization(**fit_normalization(w))
     idx = np.arange(len(w))
     gen = torch.Generator().manual_seed(0)
-    batch = Batch.draw(w, idx, net.config, gen, rollout=True, energy=True)
-    plain = Batch.draw(w, idx, net.config, torch.Generator().manual_seed(0), rollout=True)
+    energy = TrainConfig(model=net.config, rollout_weight=1.0, rollout_score="energy")
+    squared = TrainConfig(model=net.config, rollout_weight=1.0)
+    batch = Batch.draw(w, idx, energy, gen)
+    plain = Batch.draw(w, idx, squared, torch.Generator().manual_seed(0))
     assert plain.rollout_noise2 is None and batch.rollout_noise2 is not None
     assert torch.equal(batch.rollout_noise, plain.rollout_noise)  # the first draw is the same
     assert not torch.equal(batch.rollout_noise2, batch.rollout_noise)

@@ -167,7 +167,6 @@ def validation_loss(
     (the reconstruction already weighted, the free-running error not)."""
     gen = torch.Generator().manual_seed(seed)
     rollout = config.rollout_weight > 0
-    energy = config.rollout_score == "energy"
 
     def sums(b: Batch) -> tuple[float, float, float]:
         with torch.no_grad():  # grad mode is per thread: the pool's threads need it set
@@ -177,7 +176,7 @@ def validation_loss(
 
     recon = kl = steps = free = predicted = 0.0
     for idx in _batches(len(windows), config.batch_size):
-        batch = Batch.draw(windows, idx, config.model, gen, rollout, energy)
+        batch = Batch.draw(windows, idx, config, gen)
         shards = batch.shards(config.shards) if pool is not None else [batch]
         for r, k, e in pool.map(sums, shards) if pool is not None else map(sums, shards):
             recon, kl, free = recon + config.recon_weight * r, kl + k, free + e
@@ -273,21 +272,20 @@ class Batch:
         cls,
         windows: Windows,
         idx: np.ndarray,
-        config: VRNNConfig,
+        train: TrainConfig,
         gen: torch.Generator,
-        rollout: bool,
-        energy: bool = False,
     ) -> Batch:
-        """Rows ``idx`` of ``windows`` with fresh noise from ``gen`` (the rollouts' draws,
-        and the windows' poses and scenes, only with ``rollout``; a second draw for the
-        energy score with ``energy``)."""
+        """Rows ``idx`` of ``windows`` with fresh noise from ``gen``; the rollouts' draws and
+        the windows' poses and scenes only when ``train`` weights the free-running error, and
+        a second draw when it scores it with the energy score."""
+        config = train.model
         x = torch.from_numpy(windows.x[idx])
         noise = torch.randn((len(idx), x.shape[1], config.z_dim), generator=gen)
         batch = cls(x, torch.from_numpy(windows.mask[idx]), noise)
-        if rollout:
+        if train.rollout_weight > 0:
             steps = config.length - config.history
             batch.rollout_noise = torch.randn((len(idx), steps, config.z_dim), generator=gen)
-            if energy:
+            if train.rollout_score == "energy":
                 batch.rollout_noise2 = torch.randn((len(idx), steps, config.z_dim), generator=gen)
             batch.poses = torch.from_numpy(windows.poses[idx])
             batch.goal = torch.from_numpy(windows.goal[idx])
@@ -406,7 +404,7 @@ def _train_epoch(
     w = config.rollout_weight
     for idx in batches:
         beta = beta_at(step, total_steps, config.beta_cycles, config.beta_ramp)
-        batch = Batch.draw(windows, idx, config.model, gen, w > 0, config.rollout_score == "energy")
+        batch = Batch.draw(windows, idx, config, gen)
         r, k, e, grads = batch_gradient(net, params, batch, config, beta, pool)
         for p, g in zip(params, grads, strict=True):
             p.grad = g

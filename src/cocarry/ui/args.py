@@ -25,28 +25,26 @@ def _integer(text: str) -> int:
         raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
 
 
+def _at_least(text: str, low: int) -> int:
+    value = _integer(text)
+    if value < low:
+        raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {text!r}")
+    return value
+
+
 def positive_int(text: str) -> int:
     """An integer >= 1."""
-    value = _integer(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}")
-    return value
+    return _at_least(text, 1)
 
 
 def fold_count(text: str) -> int:
     """An integer >= 2: cross-validation folds (one is held out while the others train)."""
-    value = _integer(text)
-    if value < 2:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 2, got {text!r}")
-    return value
+    return _at_least(text, 2)
 
 
 def non_negative_int(text: str) -> int:
     """An integer >= 0 (seeds: numpy refuses negative ones)."""
-    value = _integer(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}")
-    return value
+    return _at_least(text, 0)
 
 
 def _number(text: str) -> float:
