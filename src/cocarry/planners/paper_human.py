@@ -1,5 +1,6 @@
 """``paper-human``: a simulated person whose intent comes from the paper authors' model of real
-people (:mod:`cocarry.models.paper`), not from rules this repository wrote.
+people (:mod:`cocarry.models.paper`), not from rules this repository wrote; the one rule it adds
+is that a person looks where it is going (``sight``).
 
 Every ``replan_s`` the person samples one future of the table from the paper's VRNN given the
 table's history as it perceived it: the team motion that real pairs produced from such a state.
@@ -12,6 +13,18 @@ layer:
 - **intent**: one sample per update, its latent draws scaled by ``temperature`` and correlated
   along the horizon (AR(1), ``CORRELATION``: a person holds one intent for a while rather than
   re-deciding every step); between updates it keeps following the last one;
+- **sight**: a person sees the room. The sampled future *goes* when, carried at the heading
+  the person holds, it touches no obstacle or wall before the goal and reaches the goal or ends
+  nearer to it. One that does not go is bent: sideways (along its course's normal, growing
+  until its first contact and held after it) by the smallest of ``BENDS`` that goes, or aimed
+  at the goal at its end when that is the smaller change, the side of its last bend first
+  (a coin the first time); if none goes, the smallest that is merely clear, else the one whose
+  first contact comes latest. It never prefers a future for being quicker or shorter. Why: the
+  model's own futures barely spread (16 draws from one state end within 3-22 px of each other,
+  26-59 px at eight times its noise), so a person cannot choose among them, and they drift into
+  the first obstacle ahead or along the top wall past the goal; blind
+  (``sight=false``) its pairs succeed 10 of 40 times on the model's own training maps, with
+  sight 38 (seed 3, ``docs/experiments.md``);
 - **push**: the force that keeps the table at the velocity that reaches the aimed-at position
   in ``delay + lookahead_s`` (its ``effort`` share of the damping, the table's internal model),
   capped at ``MAX_SPEED``, plus feedback (``gain``) on the velocity error, and a sideways push
@@ -43,12 +56,15 @@ from cocarry.models.checkpoint import load_model
 from cocarry.models.motion import MotionModel
 from cocarry.partners.person import draw_traits
 from cocarry.sim.angles import wrap_to_pi
+from cocarry.sim.geometry import NONE, SUCCESS, classify
 from cocarry.sim.params import DEFAULT_PARAMS
 from cocarry.sim.scenario import Scenario
 
 CORRELATION = 0.9  # AR(1) rho of the latent draws along a sampled future (a held intent)
 HORIZON_S = 3.0  # length of each sampled future (s), the planner's horizon
 MAX_SPEED = 65.0  # px/s: the fastest table motion a person asks for (the team tops out near 50)
+BENDS = (15.0, 30.0, 45.0, 60.0, 90.0, 120.0)  # px: the sideways bends it tries, smallest first
+GOES, CLEAR, BLOCKED = 2, 1, 0  # what a person sees of a future (PaperHuman._verdict)
 _MODELS: dict[str, MotionModel] = {}
 
 
@@ -115,10 +131,14 @@ class PaperHuman:
         rng: np.random.Generator,
         model: str = "paper",
         name: str = "paper-human",
+        sight: bool = True,
     ) -> None:
         if role not in ("robot", "human"):
             raise ValueError(f"paper-human role must be 'robot' or 'human', got {role!r}")
+        if not isinstance(sight, bool):
+            raise ValueError(f"paper-human sight must be true or false, got {sight!r}")
         self.traits, self.role, self.rng, self.name = traits, role, rng, name
+        self.sight = sight
         self.model = _model(model)
         # a sideways push along (sin th, cos th) turns the table counter-clockwise at the circle end
         self._sign = 1.0 if role == "human" else -1.0
@@ -139,6 +159,7 @@ class PaperHuman:
         self._future: np.ndarray | None = None
         self._future_frame = 0
         self._heading = float(sc.table_init[2])
+        self._side = 0.0  # its last bend: +1 / -1 along the normal (-course_y, course_x)
         self._t_start = tr.start_latency * float(self.rng.uniform(0.6, 1.4))
         self._idle_until = -1.0
         self._hand = np.zeros(2)
@@ -152,14 +173,70 @@ class PaperHuman:
         )  # sideways action per rad/s
 
     def _sample(self, frame: int, scenario: Scenario) -> np.ndarray:
-        """Sample a new future (kept as ``self._future``, from ``frame`` on) and return it."""
+        """Sample a new future (as the person sees it can go: module docstring), keep it as
+        ``self._future``, from ``frame`` on, and return it."""
         noise = self.model.noise(1, self._horizon, self.rng, correlation=CORRELATION)
         noise *= np.float32(self.traits.temperature)
-        self._future = self.model.rollout_from(
+        future = self.model.rollout_from(
             self._state.context, scenario, 1, self._horizon, noise=noise
         )[0]
+        self._future = self._steer_clear(future, scenario) if self.sight else future
         self._future_frame = frame
         return self._future
+
+    def _steer_clear(self, future: np.ndarray, scenario: Scenario) -> np.ndarray:
+        """What the person makes of ``future`` once it looks at the room: the future itself when
+        it goes (module docstring), else its smallest bend that goes, else the bend that stays
+        clear longest."""
+        steps = len(future)
+        course = future[-1, :2] - future[0, :2]
+        length = float(np.hypot(*course))
+        if length < 1.0:  # a future at rest goes nowhere to look along
+            return future
+        normal = np.array((-course[1], course[0])) / length
+        goal = np.asarray(scenario.goal, dtype=float)
+        start = float(np.hypot(*(goal - future[0, :2])))
+        contact, verdict = self._verdict(future[None], scenario, goal, start)
+        if verdict[0] == GOES:
+            return future
+        # each bend grows until the first contact and holds after it; the last one aims the
+        # future's end at the goal
+        ramp = np.minimum(1.0, np.arange(1, steps + 1) / max(int(contact[0]), 1))[:, None]
+        to_goal = goal - future[-1, :2]
+        offsets = np.array([*BENDS, *(-b for b in BENDS)])
+        variants = np.repeat(future[None], len(offsets) + 1, axis=0)
+        variants[:-1, :, :2] += offsets[:, None, None] * ramp * normal
+        variants[-1, :, :2] += ramp * to_goal
+        offsets = np.append(offsets, math.copysign(float(np.hypot(*to_goal)), to_goal @ normal))
+        contact, verdict = self._verdict(variants, scenario, goal, start)
+        if self._side == 0.0:
+            self._side = 1.0 if self.rng.random() < 0.5 else -1.0
+        for level in (GOES, CLEAR):
+            usable = np.flatnonzero(verdict == level)
+            if len(usable):
+                best = min(usable, key=lambda i: (abs(offsets[i]), offsets[i] * self._side < 0))
+                self._side = math.copysign(1.0, offsets[best])
+                return variants[best]
+        return variants[int(np.argmax(contact))]
+
+    def _verdict(
+        self, futures: np.ndarray, scenario: Scenario, goal: np.ndarray, start: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Per future, carried at the held heading: the step of its first contact (its length
+        when none) and whether it goes (:data:`GOES`: clear until it reaches the goal or ends
+        nearer to it than ``start``), is only clear (:data:`CLEAR`) or touches an obstacle or a
+        wall first (:data:`BLOCKED`)."""
+        n, steps = futures.shape[:2]
+        poses = futures.reshape(-1, 3).copy()
+        poses[:, 2] = self._heading
+        codes = classify(poses, scenario, parallel=False).reshape(n, steps)
+        hit = codes != NONE
+        contact = np.where(hit.any(axis=1), hit.argmax(axis=1), steps)
+        arrives = codes[np.arange(n), contact % steps] == SUCCESS
+        clear = (contact == steps) | arrives
+        nearer = np.hypot(*(goal - futures[:, -1, :2]).T) < start
+        verdict = np.where(clear & (arrives | nearer), GOES, np.where(clear, CLEAR, BLOCKED))
+        return contact, verdict
 
     def _target(self, frame: int, future: np.ndarray) -> np.ndarray:
         """The sampled future's pose ``delay + lookahead`` after the perceived one (its last
@@ -209,11 +286,16 @@ class PaperHuman:
 
 
 def paper_human(
-    role: str, rng: np.random.Generator, traits_seed: int | None = None, model: str = "paper"
+    role: str,
+    rng: np.random.Generator,
+    traits_seed: int | None = None,
+    model: str = "paper",
+    sight: bool = True,
 ) -> PaperHuman:
     """Factory for the built-in partner ``paper-human``: traits from ``traits_seed`` (the same
     person every time) or from ``rng`` (a stranger); ``model`` any checkpoint (default: the
-    paper's, the point of this family)."""
+    paper's, the point of this family); ``sight=false`` follows every sample as drawn, blind
+    to the room."""
     if traits_seed is not None and (
         isinstance(traits_seed, bool) or not isinstance(traits_seed, int) or traits_seed < 0
     ):
@@ -221,4 +303,4 @@ def paper_human(
             f"paper-human traits_seed must be a non-negative integer, got {traits_seed!r}"
         )
     traits = draw_paper_traits(rng if traits_seed is None else np.random.default_rng(traits_seed))
-    return PaperHuman(traits, role, rng, model)
+    return PaperHuman(traits, role, rng, model, sight=sight)
