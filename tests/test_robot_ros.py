@@ -63,15 +63,18 @@ def moving(twists) -> bool:
 def test_bridge_publishes_twists_while_poses_arrive_and_stops_when_they_stop(ros_master):
     cal = floor_calibration()
     floor, transport = Ros1Floor(cal), Ros1Transport(cal)
+    bridge = Bridge(cal, transport, constant_push("robot", None), constant_push("human", None))
+    runner = threading.Thread(target=bridge.run, kwargs={"duration_s": 30.0}, daemon=True)
+    poses: PosePublisher | None = None
     try:
         wait_until(floor.connected, 10.0, "the bridge's and the floor's topics to connect")
-        push = constant_push("robot", None)
-        bridge = Bridge(cal, transport, push, constant_push("human", None))
-        runner = threading.Thread(target=bridge.run, kwargs={"duration_s": 30.0}, daemon=True)
         poses = PosePublisher(floor)
         runner.start()
-        wait_until(lambda: moving(floor.twists["robot"]), 10.0, "the robot base to be driven")
-        assert moving(floor.twists["human"])
+        wait_until(
+            lambda: moving(floor.twists["robot"]) and moving(floor.twists["human"]),
+            10.0,
+            "both bases to be driven",
+        )  # each base's twists arrive on their own topic, in either order
         poses.stop()
         stopped_after = len(floor.twists["robot"])
         wait_until(
@@ -87,8 +90,11 @@ def test_bridge_publishes_twists_while_poses_arrive_and_stops_when_they_stop(ros
         assert all(lin == 0.0 and ang == 0.0 for _, lin, ang in after[first_zero:])
         assert floor.last_twist("human") == (0.0, 0.0)
     finally:
+        if poses is not None:
+            poses.stop()
         bridge.request_stop()
-        runner.join(timeout=5.0)
+        if runner.is_alive():
+            runner.join(timeout=5.0)
         transport.close()
         floor.close()
 
