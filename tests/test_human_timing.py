@@ -138,41 +138,66 @@ def test_rrt_effort_and_hesitation():
             make_partner(f"rrt-offline?{bad}", "robot", np.random.default_rng(0))
 
 
+def straight_planner(model: MotionModel, spread: float = 0.0, **options) -> VRNNPlanner:
+    """A ``pace="person"`` planner (no reaction time, no idle spells) whose every cycle plans
+    two futures at 30 px/s along +x from the start: the chosen one straight, the other ending
+    ``2 * spread`` aside, so the candidates' RMS spread at their end is ``spread``."""
+    cfg = PlannerConfig(
+        realtime=False, pace="person", start_latency_s=0.0, hesitation_rate=0.0, **options
+    )
+    planner = VRNNPlanner("robot", np.random.default_rng(0), cfg, model=model)
+    k = model.frame_skip
+
+    def cycle(request):
+        steps = np.arange(1, planner.horizon + 1)[:, None]
+        x = 300.0 + 30.0 * FRAME * k * steps
+        ends = np.array([0.0, 2.0])[:, None, None] * spread
+        plans = np.concatenate(
+            [np.broadcast_to(x, (2, len(steps), 1)), 300.0 + ends * steps / len(steps)], axis=2
+        )
+        plans = np.concatenate([plans, np.zeros((2, len(steps), 1))], axis=2)
+        return _Cycle(plans, np.array([1.0, 0.0]), 0, request.level)
+
+    planner._run_cycle = cycle  # type: ignore[method-assign]
+    planner.reset(SC)
+    return planner
+
+
+def moving_at(frame: int, speed: float) -> dict:
+    """The observation of the table at the start pose moving at ``speed`` px/s along +x."""
+    state = np.array([300.0, 300.0, 0.0, speed, 0.0, 0.0])
+    return observation(frame * FRAME, frame, state, np.zeros(2), np.zeros(2))
+
+
 def test_pace_person_holds_back_where_the_candidates_spread(random_model):
     """Candidates whose end points spread wider than doubt_px (as before a choice of side)
     scale the push by doubt_px / spread; a narrow spread leaves it alone."""
 
     def strength(spread: float) -> float:
-        cfg = PlannerConfig(
-            realtime=False,
-            pace="person",
-            effort=0.7,
-            start_latency_s=0.0,
-            hesitation_rate=0.0,
-            doubt_px=25.0,
-        )
-        planner = VRNNPlanner("robot", np.random.default_rng(0), cfg, model=random_model)
-        k = random_model.frame_skip
-
-        def cycle(request):
-            steps = np.arange(1, planner.horizon + 1)[:, None]
-            x = 300.0 + 30.0 * FRAME * k * steps  # 30 px/s along +x, the table's speed
-            # the chosen one straight, the other ending 2 * spread aside: RMS spread = spread
-            ends = np.array([0.0, 2.0])[:, None, None] * spread
-            plans = np.concatenate(
-                [np.broadcast_to(x, (2, len(steps), 1)), 300.0 + ends * steps / len(steps)],
-                axis=2,
-            )
-            plans = np.concatenate([plans, np.zeros((2, len(steps), 1))], axis=2)
-            return _Cycle(plans, np.array([1.0, 0.0]), 0, request.level)
-
-        planner._run_cycle = cycle  # type: ignore[method-assign]
-        planner.reset(SC)
-        obs = observation(
-            0.0, 0, np.array([300.0, 300.0, 0.0, 30.0, 0.0, 0.0]), np.zeros(2), np.zeros(2)
-        )
-        return float(np.hypot(*planner.act(obs)))
+        planner = straight_planner(random_model, spread, effort=0.7, doubt_px=25.0)
+        return float(np.hypot(*planner.act(moving_at(0, 30.0))))
 
     narrow, wide = strength(10.0), strength(50.0)
     assert narrow == pytest.approx(0.7)  # effort, at the plan's own pace (ratio 1)
     assert wide == pytest.approx(0.7 * 25.0 / 50.0)
+
+
+def test_pace_person_acts_on_the_speed_it_read_speed_delay_s_ago(random_model):
+    """The late feedback: speed_gain times the plan's speed less the table's speed as read
+    speed_delay_s ago. The table slows from the plan's 30 px/s to 20 at frame 6; the ratio
+    answers at once, the feedback 3 frames (0.1 s) later."""
+
+    def strengths(gain: float) -> list[float]:
+        planner = straight_planner(
+            random_model, effort=0.4, effort_tau_s=1e-3, speed_gain=gain, speed_delay_s=0.1
+        )
+        speeds = [30.0] * 6 + [20.0] * 6
+        return [float(np.hypot(*planner.act(moving_at(f, v)))) for f, v in enumerate(speeds)]
+
+    late = strengths(0.02)
+    assert late[:6] == pytest.approx([0.4] * 6)  # at the plan's pace: effort
+    assert late[6:9] == pytest.approx([0.4 * 30 / 20] * 3)  # the ratio, before the reading
+    assert late[9:] == pytest.approx([0.4 * 30 / 20 + 0.02 * (30 - 20)] * 3)
+    assert strengths(0.0)[9:] == pytest.approx([0.4 * 30 / 20] * 3)
+    with pytest.raises(ValueError, match="speed_gain"):
+        PlannerConfig(speed_gain=-0.1)

@@ -34,7 +34,11 @@ Every ``plan_every`` frames the planner
      now (at least :data:`PERSON_MIN_SPEED`), through a first-order filter with time constant
      ``effort_tau_s``, within [:data:`PERSON_MIN_STRENGTH`, 1]. The model's futures carry the
      team's present speed on, so the ratio says only whether the pair it learned from would
-     speed up or slow down here; ``effort`` sets the level. Where the model is in doubt, the
+     speed up or slow down here; ``effort`` sets the level. Into that filter also goes a
+     person's late feedback on its speed: ``speed_gain`` times the amount (px/s) by which the
+     table's speed as read ``speed_delay_s`` ago falls short of the plan's (negative when the
+     table was faster); acting on a late reading, it makes the team's speed wobble as a
+     pair's does. Where the model is in doubt, the
      candidates' end points spreading wider than ``doubt_px`` (root-mean-square distance
      from their mean, px), as before a choice of side, the strength is scaled by
      ``doubt_px / spread``: the end holds back until the way is clearer. On top, the end has
@@ -65,6 +69,11 @@ defaults"):
   demonstrations' pace and variation (``docs/experiments.md``, 2026-12-24: ``doubt_px`` set
   again each time the model was fine-tuned, as its candidates' spread changed); the timing
   defaults are the demonstrations' own (:mod:`~cocarry.planners.human_timing`).
+- ``speed_gain`` 0.02 per px/s (1.0 per 50 px/s) and ``speed_delay_s`` 0.25 s: the low end
+  of the velocity-feedback gains of the developers' simulated people (1.0-2.2 per 50 px/s)
+  and the middle of their reaction delays (0.15-0.35 s). Without it the team's speed changes
+  more smoothly than a pair's, and that was what gave it away (``docs/experiments.md``,
+  2026-12-25).
 
 Real time (``realtime=True``, the ``vrnn`` partner). Planning runs apart from control: ``act``
 records the pose, hands the history to a worker thread
@@ -93,6 +102,7 @@ from __future__ import annotations
 import math
 import time
 import weakref
+from collections import deque
 from dataclasses import dataclass, field, fields, replace
 from typing import Any, Literal
 
@@ -177,6 +187,8 @@ class PlannerConfig:
     hesitation_rate: float = SPELL_RATE  # pace "person": idle spells per second [1/s]
     hesitation_s: float = SPELL_S  # pace "person": mean idle-spell length [s]
     doubt_px: float = 30.0  # pace "person": candidates' spread above which it holds back [px]
+    speed_gain: float = 0.02  # pace "person": strength per px/s the late speed falls short
+    speed_delay_s: float = 0.25  # pace "person": how late it reads the table's speed [s]
     kp: Any = TRACKING_KP
     heading_limit: float = 0.35  # rad: the waypoint's heading error is clipped to this (docstring)
     model: str | None = (
@@ -239,6 +251,11 @@ class PlannerConfig:
             raise ValueError(
                 f"effort must be in (0, 1] and effort_tau_s, doubt_px > 0, "
                 f"got {self.effort!r}, {self.effort_tau_s!r}, {self.doubt_px!r}"
+            )
+        if self.speed_gain < 0 or self.speed_delay_s < 0:
+            raise ValueError(
+                f"speed_gain and speed_delay_s must be >= 0, "
+                f"got {self.speed_gain!r}, {self.speed_delay_s!r}"
             )
         check_timing(
             {k: getattr(self, k) for k in ("start_latency_s", "hesitation_rate", "hesitation_s")}
@@ -341,6 +358,7 @@ class VRNNPlanner:
         k = self.model.frame_skip
         self.horizon = max(1, round(c.horizon_s / (FRAME * k)))
         self.lookahead_frames = max(1, round(c.lookahead_s / FRAME))
+        self.speed_delay_frames = round(c.speed_delay_s / FRAME)
         self.max_age_frames = max(1, round(c.max_plan_age_s / FRAME))
         floor = min(self.horizon, math.ceil((self.lookahead_frames + self.max_age_frames) / k))
         self.levels = [
@@ -377,6 +395,8 @@ class VRNNPlanner:
         self._plan_frame = 0
         self._pace_target: np.ndarray | None = None  # pace "model": the filtered target
         self._strength: float | None = None  # pace "person": the filtered strength
+        # pace "person": the table's speeds it read, the oldest the one it acts on
+        self._speeds: deque[float] = deque(maxlen=self.speed_delay_frames + 1)
         self._spread = 0.0  # px: the tracked cycle's candidates' spread at their horizon
         if self.hesitation is not None:
             self.hesitation.reset()
@@ -558,7 +578,10 @@ class VRNNPlanner:
         step 4); the hesitation is applied in :meth:`act`."""
         c = self.config
         speed = float(np.hypot(*np.asarray(obs["table_velocity"], dtype=np.float64)[:2]))
-        target = c.effort * float(np.hypot(velocity[0], velocity[1])) / max(speed, PERSON_MIN_SPEED)
+        self._speeds.append(speed)
+        plan_speed = float(np.hypot(velocity[0], velocity[1]))
+        target = c.effort * plan_speed / max(speed, PERSON_MIN_SPEED)
+        target += c.speed_gain * (plan_speed - self._speeds[0])
         if self._strength is None:
             self._strength = target
         else:
