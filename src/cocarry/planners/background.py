@@ -21,7 +21,8 @@ also keeps the worker from interrupting ``act`` when a kernel returns. An except
 going quiet.
 
 :func:`planning_summary` is the one form in which real-time planners report an episode
-(``planning_stats()``, stored with each real-time episode).
+(``planning_stats()``, stored with each real-time episode); :class:`CycleLog` is what the model
+planners keep of their cycles to give it.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
 import numpy as np
@@ -176,3 +177,37 @@ def planning_summary(
         "plan_age_ms_p99": pct(ages, 99),
         "plan_age_ms_max": pct(ages, 100),
     }
+
+
+@dataclass
+class CycleLog:
+    """What a planner keeps of one episode's cycles (for overlays, logs and benchmarks): times
+    in ms, ``plan_age_frames`` the age of the plan in use at each ``act`` (real time)."""
+
+    cycles: int = 0
+    late: int = 0  # cycles that took longer than the planner's own period
+    fallback_frames: int = 0  # frames with no usable plan: the end complied with its partner
+    plan_ms: float = 0.0  # the last cycle's wall time
+    history_ms: list[float] = field(default_factory=list)
+    plan_age_frames: list[int] = field(default_factory=list)
+
+    def record(self, seconds: float, period_s: float) -> None:
+        """A finished cycle that took ``seconds``, late when longer than ``period_s``."""
+        self.cycles += 1
+        self.late += seconds > period_s
+        self.plan_ms = seconds * 1e3
+        self.history_ms.append(self.plan_ms)
+
+    def summary(self, realtime: bool, frames: int, dt: float, **extra: Any) -> dict[str, Any]:
+        """:func:`planning_summary` of these cycles over ``frames`` frames of ``dt`` s, with
+        ``late_cycles`` and ``extra`` entries."""
+        return planning_summary(
+            "realtime" if realtime else "offline",
+            [ms / 1e3 for ms in self.history_ms],
+            self.plan_age_frames,
+            frames,
+            dt,
+            self.fallback_frames,
+            late_cycles=self.late,
+            **extra,
+        )

@@ -64,7 +64,7 @@ from __future__ import annotations
 import math
 import time
 import weakref
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -82,7 +82,7 @@ from cocarry.models.copolicy import (
     recent_inputs,
 )
 from cocarry.partners.protocol import PartnerError, observation
-from cocarry.planners.background import PlanningThread, planning_summary
+from cocarry.planners.background import CycleLog, PlanningThread
 from cocarry.planners.control import FORCE_SOURCES, PartnerForceEstimator, Role
 from cocarry.sim import dynamics
 from cocarry.sim.params import DEFAULT_PARAMS
@@ -198,17 +198,11 @@ class _Cycle:
 
 
 @dataclass
-class Diagnostics:
-    """This episode's planning (times in ms; ``plan_age_frames``: the used plan's age at each
-    ``act`` in real time)."""
+class Diagnostics(CycleLog):
+    """This episode's planning (:class:`~cocarry.planners.background.CycleLog`; a cycle is
+    late when longer than ``FRAME_STEP`` frames)."""
 
-    cycles: int = 0
-    late: int = 0  # cycles that took longer than FRAME_STEP frames
     warm_started: int = 0  # cycles that started from the previous plan
-    fallback_frames: int = 0  # frames with no usable plan: the partner complied
-    plan_ms: float = 0.0  # the last cycle's wall time
-    history_ms: list[float] = field(default_factory=list)
-    plan_age_frames: list[int] = field(default_factory=list)
 
 
 class CoPolicyPlanner:
@@ -327,17 +321,13 @@ class CoPolicyPlanner:
         return self._plan
 
     def planning_stats(self) -> dict[str, Any]:
-        """This episode's planning (:func:`~cocarry.planners.background.planning_summary`)."""
+        """This episode's planning (:meth:`~cocarry.planners.background.CycleLog.summary`)."""
         d = self.diagnostics
-        return planning_summary(
-            "realtime" if self.config.realtime else "offline",
-            [ms / 1e3 for ms in d.history_ms],
-            d.plan_age_frames,
+        return d.summary(
+            self.config.realtime,
             len(self._states) if self._scenario is not None else 1,
             FRAME,
-            d.fallback_frames,
             warmup_ms=self.warmup_ms,
-            late_cycles=d.late,
             warm_started_cycles=d.warm_started,
             policy=self.config.kind,
             steps=self.config.steps,
@@ -378,11 +368,8 @@ class CoPolicyPlanner:
         rest = shifted_plan(plan, EXECUTED + (now - frame) // FRAME_STEP)
         self._poses = None if rest is None else roll_plan(state, rest[: HORIZON - EXECUTED])
         d = self.diagnostics
-        d.cycles += 1
-        d.late += seconds > FRAME_STEP * FRAME
+        d.record(seconds, FRAME_STEP * FRAME)
         d.warm_started += cycle.warm
-        d.plan_ms = seconds * 1e3
-        d.history_ms.append(d.plan_ms)
 
     def _row(self, frame: int) -> np.ndarray | None:
         """The plan's joint action for ``frame`` (module docstring, "Alignment"), or None when

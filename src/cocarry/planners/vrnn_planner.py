@@ -103,7 +103,7 @@ import math
 import time
 import weakref
 from collections import deque
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, fields, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -111,7 +111,7 @@ import numpy as np
 from cocarry.models.checkpoint import load_model
 from cocarry.models.motion import Context, IncrementalState, MotionModel
 from cocarry.partners.protocol import observation
-from cocarry.planners.background import PlanningThread, planning_summary
+from cocarry.planners.background import CycleLog, PlanningThread
 from cocarry.planners.control import (
     TRACKING_KP,
     EndController,
@@ -308,22 +308,16 @@ class _Cycle:
 
 
 @dataclass
-class Diagnostics:
-    """What the planner has done this episode (for overlays, logs and benchmarks). Times in ms;
-    ``plan_age_frames`` holds the age of the tracked plan at each ``act`` (real time)."""
+class Diagnostics(CycleLog):
+    """What the planner has done this episode (:class:`~cocarry.planners.background.CycleLog`;
+    a cycle is late when longer than ``plan_every`` frames), and its last cycle's candidates."""
 
-    cycles: int = 0
-    late: int = 0  # cycles that took longer than plan_every frames
     degraded: int = 0  # cycles planned below the top rung
-    fallback_frames: int = 0  # frames with no usable plan: the robot complied with its partner
-    plan_ms: float = 0.0  # the last cycle's wall time
     level: int = 0  # rung of the last cycle
     candidates: np.ndarray | None = None
     scores: np.ndarray | None = None
     chosen: int = -1
     plan: np.ndarray | None = None
-    history_ms: list[float] = field(default_factory=list)
-    plan_age_frames: list[int] = field(default_factory=list)
 
 
 class VRNNPlanner:
@@ -517,11 +511,9 @@ class VRNNPlanner:
             else:
                 self._level = cycle.level
         d = self.diagnostics
-        d.cycles += 1
-        d.late += seconds > period
+        d.record(seconds, period)
         d.degraded += cycle.level > 0
-        d.plan_ms, d.level = seconds * 1e3, cycle.level
-        d.history_ms.append(d.plan_ms)
+        d.level = cycle.level
         d.candidates, d.scores, d.chosen, d.plan = (
             cycle.candidates,
             cycle.scores,
@@ -605,17 +597,13 @@ class VRNNPlanner:
         return self._plan
 
     def planning_stats(self) -> dict[str, Any]:
-        """This episode's planning (:func:`~cocarry.planners.background.planning_summary`)."""
+        """This episode's planning (:meth:`~cocarry.planners.background.CycleLog.summary`)."""
         d = self.diagnostics
-        return planning_summary(
-            "realtime" if self.config.realtime else "offline",
-            [ms / 1e3 for ms in d.history_ms],
-            d.plan_age_frames,
+        return d.summary(
+            self.config.realtime,
             len(self._poses) if self._scenario is not None else 1,
             FRAME,
-            d.fallback_frames,
             warmup_ms=self.warmup_ms,
-            late_cycles=d.late,
             degraded_cycles=d.degraded,
         )
 
