@@ -81,6 +81,16 @@ def fill(argv: list[str], c: dict[str, Path]) -> list[str]:
     return [str(a).format(**{k: str(v) for k, v in c.items()}) for a in argv]
 
 
+def idle_sweep(out: Path, summary: Path, episodes: int, max_steps: int | None = None) -> list[str]:
+    """``eval teams`` of two idle partners on training maps: a sweep that writes but costs
+    nothing."""
+    steps = [] if max_steps is None else ["--max-steps", str(max_steps)]
+    return [
+        *("eval", "teams", "--robot", "idle", "--human", "idle", "--maps", "train"),
+        *("--episodes", str(episodes), *steps, "--out", str(out), "--json", str(summary)),
+    ]
+
+
 # Every command that writes, with the option that names its output. {out} is replaced by a
 # path inside the directory under test.
 OUTPUTS = [
@@ -250,24 +260,7 @@ def test_a_directory_that_turns_read_only_mid_run_is_a_one_line_error(ctx, tmp_p
     os.chmod(tmp_path, 0o755)
     (tmp_path / "hil" / "episodes").mkdir(parents=True)
     os.chmod(tmp_path / "hil" / "episodes", 0o555)
-    argv = [
-        "eval",
-        "teams",
-        "--robot",
-        "idle",
-        "--human",
-        "idle",
-        "--maps",
-        "train",
-        "--episodes",
-        "1",
-        "--max-steps",
-        "5",
-        "--out",
-        str(tmp_path / "hil"),
-        "--json",
-        str(tmp_path / "h.json"),
-    ]
+    argv = idle_sweep(tmp_path / "hil", tmp_path / "h.json", episodes=1, max_steps=5)
     env = {**os.environ, "PYTHONPATH": str(SRC)}
     proc = subprocess.run(
         [*DROP_DAC, sys.executable, "-m", "cocarry.ui.cli", *argv],
@@ -395,22 +388,7 @@ WRONG_PARTNERS = [
 @pytest.mark.parametrize("spec, message", WRONG_PARTNERS, ids=[s for s, _ in WRONG_PARTNERS])
 def test_wrong_partner_specs_fail_before_anything_runs(ctx, capsys, tmp_path, slot, spec, message):
     spec = fill([spec], ctx)[0]
-    argv = [
-        "eval",
-        "teams",
-        "--robot",
-        "idle",
-        "--human",
-        "idle",
-        "--maps",
-        "train",
-        "--episodes",
-        "2",
-        "--out",
-        str(tmp_path / "out"),
-        "--json",
-        str(tmp_path / "s.json"),
-    ]
+    argv = idle_sweep(tmp_path / "out", tmp_path / "s.json", episodes=2)
     argv[argv.index(slot) + 1] = spec
     code, err = run_inprocess(argv, capsys)
     assert_clean_error(code, err, slot, message)
@@ -490,24 +468,7 @@ def test_wrong_kind_of_input_file(ctx, capsys, argv, path):
 
 
 def test_corrupt_sweep_cache_is_named_and_redone(ctx, capsys, caplog, tmp_path):
-    argv = [
-        "eval",
-        "teams",
-        "--robot",
-        "idle",
-        "--human",
-        "idle",
-        "--maps",
-        "train",
-        "--episodes",
-        "3",
-        "--max-steps",
-        "20",
-        "--out",
-        str(tmp_path / "o"),
-        "--json",
-        str(tmp_path / "s.json"),
-    ]
+    argv = idle_sweep(tmp_path / "o", tmp_path / "s.json", episodes=3, max_steps=20)
     assert run_inprocess(argv, capsys)[0] == 0
     first = json.loads((tmp_path / "s.json").read_text())
     summary, npz = tmp_path / "o" / "ep-00000.json", tmp_path / "o" / "episodes" / "ep-00001.npz"
@@ -529,24 +490,7 @@ def test_corrupt_sweep_cache_is_named_and_redone(ctx, capsys, caplog, tmp_path):
 
 
 def test_cached_summary_of_another_sweep_is_still_refused(ctx, capsys, tmp_path):
-    argv = [
-        "eval",
-        "teams",
-        "--robot",
-        "idle",
-        "--human",
-        "idle",
-        "--maps",
-        "train",
-        "--episodes",
-        "1",
-        "--max-steps",
-        "5",
-        "--out",
-        str(tmp_path / "o"),
-        "--json",
-        str(tmp_path / "s.json"),
-    ]
+    argv = idle_sweep(tmp_path / "o", tmp_path / "s.json", episodes=1, max_steps=5)
     assert run_inprocess(argv, capsys)[0] == 0
     code, err = run_inprocess([*argv, "--seed", "4"], capsys)
     assert_clean_error(code, err, str(tmp_path / "o" / "ep-00000.json"), "another sweep")

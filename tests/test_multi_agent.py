@@ -9,6 +9,7 @@ from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from pettingzoo.utils.wrappers import ClipOutOfBoundsWrapper, OrderEnforcingWrapper
 
+from _scenes import NEAR_GOAL, OPEN
 from cocarry import table_carry_v0
 from cocarry.sim.multi_agent import TableCarryParallelEnv
 from cocarry.sim.scenario import Scenario
@@ -16,22 +17,6 @@ from cocarry.sim.table_carry import TableCarryEnv
 
 DT = 1.0 / 30.0
 
-# Open floor: the table at rest in the middle, heading 0 (robot end at +x), no obstacles.
-OPEN = Scenario(
-    table_init=[600.0, 300.0, 0.0],
-    goal=[1000.0, 120.0],
-    obstacles=[],
-    obstacle_sizes=[],
-    name="test/open",
-)
-# The robot's triangle tip (x + 94.5) is 39.5 px short of the goal X's left corner (480 - 46).
-NEAR_GOAL = Scenario(
-    table_init=[300.0, 300.0, 0.0],
-    goal=[480.0, 300.0],
-    obstacles=[],
-    obstacle_sizes=[],
-    name="test/near-goal",
-)
 # The drawing's left edge (x - 95.5) is 14.5 px from the window's left edge.
 NEAR_WALL = Scenario(
     table_init=[110.0, 300.0, 0.0],

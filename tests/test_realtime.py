@@ -14,7 +14,7 @@ from cocarry.models.motion import MotionModel
 from cocarry.models.vrnn import VRNN, VRNNConfig
 from cocarry.partners.basic import Idle
 from cocarry.partners.protocol import observation
-from cocarry.planners.background import PlanningThread
+from cocarry.planners.background import CycleLog, PlanningThread
 from cocarry.planners.rrt import DecRRT
 from cocarry.planners.vrnn_planner import PlannerConfig, VRNNPlanner
 from cocarry.sim.scenario import Scenario
@@ -193,6 +193,22 @@ def test_planning_thread_drops_stale_work_and_reports_errors():
     with pytest.raises(RuntimeError, match="planner broke"):
         worker.latest()
     worker.close()
+
+
+def test_the_cycle_log_counts_late_cycles_and_reports_them_in_ms_and_per_second():
+    log = CycleLog()
+    for seconds in (0.05, 0.2, 0.08):  # one late of three, at a 0.1 s period
+        log.record(seconds, 0.1)
+    log.plan_age_frames += [0, 1, 2, 3]
+    log.fallback_frames = 2
+    stats = log.summary(True, 30, 1 / 30, warmup_ms=7.0)
+    assert (log.cycles, log.late, log.plan_ms) == (3, 1, pytest.approx(80.0))
+    assert stats["mode"] == "realtime" and stats["late_cycles"] == 1 and stats["warmup_ms"] == 7.0
+    assert stats["cycles"] == 3 and stats["plans_per_s"] == pytest.approx(3.0)  # 3 in 1 s
+    assert stats["cycle_ms_p50"] == pytest.approx(80.0)
+    assert stats["plan_age_ms_max"] == pytest.approx(100.0)  # 3 frames
+    assert stats["fallback_frames"] == 2 and stats["frames"] == 30
+    assert CycleLog().summary(False, 0, 1 / 30)["mode"] == "offline"
 
 
 class SlowRobot:

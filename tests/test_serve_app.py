@@ -670,6 +670,7 @@ def test_the_experimenter_page_in_a_browser(tmp_path):
     from selenium.webdriver.chrome.options import Options
     from selenium.webdriver.chrome.service import Service
     from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
 
     shots = Path(os.environ.get("COCARRY_SCREENSHOTS") or tmp_path / "screenshots")
     shots.mkdir(parents=True, exist_ok=True)
@@ -684,6 +685,12 @@ def test_the_experimenter_page_in_a_browser(tmp_path):
     options.add_argument("--window-size=1100,800")
     options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
     driver = webdriver.Chrome(options=options, service=Service(CHROMEDRIVER))
+
+    def arrives(css: str):
+        """The element ``css`` once the page a form submitted has come (a loaded machine makes
+        the server slow to answer)."""
+        return WebDriverWait(driver, 30).until(lambda d: d.find_element(By.CSS_SELECTOR, css))
+
     try:
         driver.get(f"{base}/admin")
         assert "wrong or missing admin secret" in driver.find_element(By.TAG_NAME, "body").text
@@ -692,7 +699,7 @@ def test_the_experimenter_page_in_a_browser(tmp_path):
         field = driver.find_element(By.NAME, "participant")
         field.send_keys("p03")
         field.submit()
-        notice = driver.find_element(By.CSS_SELECTOR, "p.notice")
+        notice = arrives("p.notice")
         assert notice.text.startswith("Link for participant p03: http://127.0.0.1")
         link = notice.find_element(By.TAG_NAME, "a").get_attribute("href")
         cells = [td.text for td in driver.find_elements(By.CSS_SELECTOR, "table td")]
@@ -705,7 +712,7 @@ def test_the_experimenter_page_in_a_browser(tmp_path):
         bad.send_keys("not/valid")
         driver.execute_script("arguments[0].form.noValidate = true", bad)
         bad.submit()
-        assert "Refused:" in driver.find_element(By.CSS_SELECTOR, "p.notice.refused").text
+        assert "Refused:" in arrives("p.notice.refused").text
         driver.save_screenshot(str(shots / "admin_refused.png"))
         errors = [
             e["message"]

@@ -118,6 +118,7 @@ def test_sigterm_to_cocarry_twin_exits_130_and_stops_its_rosmaster(tmp_path):
         pytest.skip("roscore is not installed (Debian package ros-core; `make system-deps`)")
     env = {k: v for k, v in os.environ.items() if not k.startswith("ROS_")}
     env["PYTHONPATH"] = str(ROOT / "src") + os.pathsep + env.get("PYTHONPATH", "")
+    env["PYTHONFAULTHANDLER"] = "1"  # SIGABRT then prints every thread's stack (below)
     stderr = tmp_path / "twin.stderr"
     with open(stderr, "wb") as err:
         proc = subprocess.Popen(
@@ -149,7 +150,10 @@ def test_sigterm_to_cocarry_twin_exits_130_and_stops_its_rosmaster(tmp_path):
         try:
             rc = proc.wait(timeout=60)
         except subprocess.TimeoutExpired:
-            pytest.fail("cocarry twin still ran 60 s after SIGTERM")
+            proc.send_signal(signal.SIGABRT)  # where it hangs: each thread's stack on stderr
+            proc.wait(timeout=30)
+            why = stderr.read_text(errors="replace")[-6000:]
+            pytest.fail(f"cocarry twin still ran 60 s after SIGTERM:\n{why}")
         assert rc == 130, stderr.read_text(errors="replace")[-2000:]
         assert _wait(lambda: not _running(master, ros[master][0]), 30.0), (
             f"the rosmaster (pid {master}) still runs 30 s after cocarry twin exited"

@@ -9,6 +9,7 @@ from gymnasium.vector import AutoresetMode, SyncVectorEnv
 from gymnasium.vector.utils import batch_space
 from gymnasium.wrappers.vector import NormalizeObservation, RecordEpisodeStatistics
 
+from _scenes import NEAR_GOAL, OPEN
 from cocarry.sim import geometry
 from cocarry.sim.batch import BatchSim
 from cocarry.sim.geometry import PackedScenes
@@ -18,21 +19,6 @@ from cocarry.sim.table_carry import TableCarryEnv
 from cocarry.sim.vector import INFO_KEYS, TableCarryVectorEnv
 
 DT = 1.0 / 30.0
-OPEN = Scenario(
-    table_init=[600.0, 300.0, 0.0],
-    goal=[1000.0, 120.0],
-    obstacles=[],
-    obstacle_sizes=[],
-    name="test/open",
-)
-# Robot tip (x + 94.5) 39.5 px short of the goal X (480 - 46).
-NEAR_GOAL = Scenario(
-    table_init=[300.0, 300.0, 0.0],
-    goal=[480.0, 300.0],
-    obstacles=[],
-    obstacle_sizes=[],
-    name="test/near-goal",
-)
 # Robot tip 40.5 px short of the obstacle's left face (460 - 25).
 NEAR_OBSTACLE = Scenario(
     table_init=[300.0, 300.0, 0.0],
