@@ -4,9 +4,12 @@ on the in-memory LoopbackTransport (with a fake clock, so every watchdog is exac
 from __future__ import annotations
 
 import math
+import os
+import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -26,7 +29,7 @@ from cocarry.robot.admittance import (
     twists_for_velocity,
     virtual_velocity,
 )
-from cocarry.robot.bridge import Bridge, VelocityFilter
+from cocarry.robot.bridge import Bridge, VelocityFilter, raise_if_terminated, sigterm_interrupts
 from cocarry.robot.calibration import (
     Calibration,
     CalibrationError,
@@ -664,6 +667,30 @@ def test_an_exception_or_ctrl_c_leaves_zero_twists_and_the_episode(tmp_path, err
     assert {tr.sent[-1][1], tr.sent[-2][1]} == {"robot", "human"}
     ep = load_episode(bridge.episode_path)
     assert ep.n_steps == 8 and ep.extra["robot"]["end_reason"] == reason
+
+
+def test_a_sigterm_whose_interrupt_was_swallowed_still_ends_the_run():
+    """The interrupt lands in whatever runs when SIGTERM comes; code with a bare ``except:``
+    there (rospy's, during start-up) swallowed it once, and the twin ran on. The run still
+    ends at its first tick, with zero twists, and the SIGTERM is forgotten once the outermost
+    block is left."""
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("Python runs signal handlers in the main thread only")
+    bridge, tr, clock = make_bridge(Push([1.0, 0.0]), Push([1.0, 0.0]))
+    tr.put_pose(3.0, 1.5, 0.0)
+    with sigterm_interrupts():
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5.0)  # the handler raises in here
+        except KeyboardInterrupt:
+            pass  # what a bare except: does
+        else:
+            pytest.fail("SIGTERM did not interrupt")
+        with pytest.raises(KeyboardInterrupt):
+            bridge.run(duration_s=10.0)
+    assert bridge.end_reason == "interrupt"
+    assert [s[1:] for s in tr.sent] == [("robot", 0.0, 0.0), ("human", 0.0, 0.0)]
+    raise_if_terminated()  # forgotten: a later run in this process is not ended by it
 
 
 def test_a_partner_spec_drives_the_bridge():

@@ -337,6 +337,7 @@ class Bridge:
                 start = time.monotonic()
                 due = start
                 while self.outcome is None:
+                    raise_if_terminated()
                     if self._stop_requested.is_set():
                         reason = REQUESTED
                         break
@@ -421,18 +422,42 @@ def _warm_up_kernels() -> None:
     dynamics.interaction_force(np.zeros((1, 3)), np.zeros((1, 4)))
 
 
+class _Sigterm:
+    """Whether a SIGTERM came inside :func:`sigterm_interrupts`, until the outermost one is
+    left (``depth``: how many are open)."""
+
+    came = threading.Event()
+    depth = 0
+
+
 @contextmanager
 def sigterm_interrupts() -> Iterator[None]:
-    """While inside, SIGTERM raises ``KeyboardInterrupt`` as SIGINT does (main thread only)."""
+    """While inside, SIGTERM raises ``KeyboardInterrupt`` as SIGINT does (main thread only).
+    It is also remembered until the outermost such block is left, and
+    :func:`raise_if_terminated` raises it again. Why: the interrupt lands in whatever the main
+    thread runs, and code with a bare ``except:`` there (rospy has some) swallows it. One
+    SIGTERM should still end the run."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
 
     def interrupt(signum: int, frame: Any) -> None:
+        _Sigterm.came.set()
         raise KeyboardInterrupt
 
     previous = signal.signal(signal.SIGTERM, interrupt)
+    _Sigterm.depth += 1
     try:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+        _Sigterm.depth -= 1
+        if _Sigterm.depth == 0:
+            _Sigterm.came.clear()
+
+
+def raise_if_terminated() -> None:
+    """``KeyboardInterrupt`` if a SIGTERM came inside :func:`sigterm_interrupts`, whether or
+    not its first interrupt got through."""
+    if _Sigterm.came.is_set():
+        raise KeyboardInterrupt

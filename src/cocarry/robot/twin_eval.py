@@ -54,7 +54,12 @@ from cocarry.data.episode import load_episode
 from cocarry.eval.episode_metrics import aggregate, episode_summary
 from cocarry.io.atomic import atomic_write, atomic_write_text
 from cocarry.partners.protocol import Partner, close_partners, make_partner
-from cocarry.robot.bridge import DEFAULT_RATE_HZ, Bridge, sigterm_interrupts
+from cocarry.robot.bridge import (
+    DEFAULT_RATE_HZ,
+    Bridge,
+    raise_if_terminated,
+    sigterm_interrupts,
+)
 from cocarry.robot.calibration import Calibration
 from cocarry.robot.ros1 import DEBIAN_PACKAGES, Ros1Transport, RosError
 from cocarry.robot.twin_node import DEFAULT_RATE_HZ as MOCAP_RATE_HZ
@@ -286,6 +291,7 @@ def ros_master(uri: str | None = None) -> Iterator[str]:
 def _wait_for(condition: Callable[[], bool], timeout_s: float, what: str) -> None:
     deadline = time.monotonic() + timeout_s
     while not condition():
+        raise_if_terminated()
         if time.monotonic() > deadline:
             raise RosError(f"timed out after {timeout_s:g} s waiting for {what}")
         time.sleep(0.02)
@@ -471,6 +477,7 @@ def run_twin_eval(
     # SIGTERM ends the run as Ctrl+C does, so a private master is stopped on the way out
     with sigterm_interrupts(), ros_master(master_uri) as uri:
         for i, sc_dict in enumerate(scenarios):
+            raise_if_terminated()
             scenario = Scenario.from_dict(sc_dict)
             ss = np.random.SeedSequence(seed, spawn_key=(i,))
             robot_rng, human_rng = (np.random.default_rng(s) for s in ss.spawn(2))
