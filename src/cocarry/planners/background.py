@@ -184,19 +184,25 @@ class CycleLog:
     """What a planner keeps of one episode's cycles (for overlays, logs and benchmarks): times
     in ms, ``plan_age_frames`` the age of the plan in use at each ``act`` (real time)."""
 
-    cycles: int = 0
     late: int = 0  # cycles that took longer than the planner's own period
     fallback_frames: int = 0  # frames with no usable plan: the end complied with its partner
-    plan_ms: float = 0.0  # the last cycle's wall time
-    history_ms: list[float] = field(default_factory=list)
+    history_ms: list[float] = field(default_factory=list)  # each finished cycle's wall time
     plan_age_frames: list[int] = field(default_factory=list)
+
+    @property
+    def cycles(self) -> int:
+        """Finished cycles."""
+        return len(self.history_ms)
+
+    @property
+    def plan_ms(self) -> float:
+        """The last cycle's wall time (0 before the first)."""
+        return self.history_ms[-1] if self.history_ms else 0.0
 
     def record(self, seconds: float, period_s: float) -> None:
         """A finished cycle that took ``seconds``, late when longer than ``period_s``."""
-        self.cycles += 1
         self.late += seconds > period_s
-        self.plan_ms = seconds * 1e3
-        self.history_ms.append(self.plan_ms)
+        self.history_ms.append(seconds * 1e3)
 
     def summary(self, realtime: bool, frames: int, dt: float, **extra: Any) -> dict[str, Any]:
         """:func:`planning_summary` of these cycles over ``frames`` frames of ``dt`` s, with
